@@ -1,0 +1,1 @@
+"""The ``oppo-sb`` command line."""

@@ -1,0 +1,219 @@
+"""Trajectory data: episodes from Minari or arrays, window and segment sampling.
+
+Episodes are stored concatenated (one array per field plus offsets) so a 1M-step dataset
+costs only its raw size. Rewards are kept for scripted teachers and evaluation; nothing in
+training reads them.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from oppo_sb.errors import OPPOError
+
+
+@dataclass
+class Batch:
+    """Left-padded segments. states (B,T,S), actions (B,T,A), timesteps (B,T), mask (B,T)."""
+
+    states: np.ndarray
+    actions: np.ndarray
+    timesteps: np.ndarray
+    mask: np.ndarray
+
+
+class TrajectoryDataset:
+    """Episodes of (observation, action[, reward]) with stable episode ids.
+
+    :param observations: one (T_e, S) array per episode, aligned with its actions
+    :param actions: one (T_e, A) array per episode
+    :param rewards: optional (T_e,) arrays (teachers and scores only, never training)
+    :param episode_ids: stable ids (Minari's ``EpisodeData.id``); default 0..n-1
+    :param dataset_id: the Minari id the data came from, if any
+    :param observation_space: defaults to an unbounded Box of the observation size
+    :param action_space: defaults to a Box spanning the observed actions
+    """
+
+    def __init__(self, observations: Sequence[np.ndarray], actions: Sequence[np.ndarray],
+                 rewards: Sequence[np.ndarray] | None = None,
+                 episode_ids: Sequence[int] | None = None, dataset_id: str | None = None,
+                 observation_space: gym.spaces.Box | None = None,
+                 action_space: gym.spaces.Box | None = None,
+                 env_spec: Any = None) -> None:
+        if len(observations) == 0:
+            raise OPPOError("the dataset has no episodes; give at least one episode")
+        if len(observations) != len(actions):
+            raise OPPOError(f"{len(observations)} observation arrays but {len(actions)} action "
+                            "arrays; give one of each per episode")
+        ids = np.arange(len(observations)) if episode_ids is None else np.asarray(episode_ids)
+        if len(ids) != len(observations) or len(np.unique(ids)) != len(ids):
+            raise OPPOError("episode_ids must be unique, one per episode")
+        obs_list, act_list, rew_list = [], [], []
+        for k, (o, a) in enumerate(zip(observations, actions, strict=True)):
+            o = np.asarray(o, dtype=np.float32)
+            a = np.asarray(a, dtype=np.float32)
+            if o.ndim == 1:
+                o = o[:, None]
+            if a.ndim == 1:
+                a = a[:, None]
+            if len(a) == 0:
+                raise OPPOError(f"episode {ids[k]} has no actions; drop empty episodes")
+            if len(o) != len(a):
+                raise OPPOError(f"episode {ids[k]} has {len(o)} observations but {len(a)} "
+                                "actions; align them (Minari stores T+1 observations: use "
+                                "TrajectoryDataset.from_minari)")
+            obs_list.append(o)
+            act_list.append(a)
+            if rewards is not None:
+                r = np.asarray(rewards[k], dtype=np.float32).reshape(-1)
+                if len(r) != len(a):
+                    raise OPPOError(f"episode {ids[k]} has {len(r)} rewards but {len(a)} actions")
+                rew_list.append(r)
+        dims = {(o.shape[1], a.shape[1]) for o, a in zip(obs_list, act_list, strict=True)}
+        if len(dims) != 1:
+            raise OPPOError(f"episodes disagree on observation/action sizes: {sorted(dims)}")
+        self.lengths = np.array([len(a) for a in act_list], dtype=np.int64)
+        self.offsets = np.concatenate([[0], np.cumsum(self.lengths)]).astype(np.int64)
+        self.observations = np.concatenate(obs_list)
+        self.actions = np.concatenate(act_list)
+        self.rewards = np.concatenate(rew_list) if rewards is not None else None
+        self.episode_ids = ids.astype(np.int64)
+        self.dataset_id = dataset_id
+        self.env_spec = env_spec
+        for name, values in (("observations", self.observations), ("actions", self.actions),
+                             ("rewards", self.rewards)):
+            if values is not None and not np.isfinite(values).all():
+                bad = int(np.nonzero(~np.isfinite(values.reshape(len(values), -1)).all(1))[0][0])
+                episode = int(np.searchsorted(self.offsets, bad, side="right") - 1)
+                raise OPPOError(f"{name} contain NaN or inf (episode id "
+                                f"{self.episode_ids[episode]}, step {bad - self.offsets[episode]}); "
+                                "clean or drop that episode")
+        obs_dim, act_dim = self.observations.shape[1], self.actions.shape[1]
+        self.observation_space = observation_space or gym.spaces.Box(
+            -np.inf, np.inf, (obs_dim,), np.float32)
+        self.action_space = action_space or gym.spaces.Box(
+            self.actions.min(0), self.actions.max(0), (act_dim,), np.float32)
+        self._index = {int(e): k for k, e in enumerate(self.episode_ids)}
+
+    @classmethod
+    def from_minari(cls, dataset: Any) -> TrajectoryDataset:
+        """Read a ``minari.MinariDataset``; its T+1 observations are aligned as ``obs[:-1]``."""
+        obs_space, act_space = dataset.observation_space, dataset.action_space
+        for name, space in (("observation", obs_space), ("action", act_space)):
+            if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
+                raise OPPOError(f"OPPO needs a flat Box {name} space, the dataset has {space}; "
+                                "flatten it first (gymnasium.wrappers.FlattenObservation)")
+        observations, actions, rewards, ids = [], [], [], []
+        for episode in dataset.iterate_episodes():
+            observations.append(np.asarray(episode.observations)[:-1])
+            actions.append(np.asarray(episode.actions))
+            rewards.append(np.asarray(episode.rewards))
+            ids.append(int(episode.id))
+        try:
+            env_spec = dataset.env_spec
+        except Exception:  # a dataset without a recorded environment
+            env_spec = None
+        return cls(observations, actions, rewards, ids, dataset_id=dataset.id,
+                   observation_space=obs_space, action_space=act_space, env_spec=env_spec)
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self.lengths)
+
+    @property
+    def num_steps(self) -> int:
+        return int(self.offsets[-1])
+
+    @property
+    def obs_dim(self) -> int:
+        return int(self.observations.shape[1])
+
+    @property
+    def act_dim(self) -> int:
+        return int(self.actions.shape[1])
+
+    def position(self, episode_id: int) -> int:
+        """Positional index of a stable episode id."""
+        try:
+            return self._index[int(episode_id)]
+        except KeyError:
+            raise OPPOError(f"episode id {episode_id} is not in the dataset") from None
+
+    def episode_returns(self) -> np.ndarray:
+        if self.rewards is None:
+            raise OPPOError("the dataset has no rewards")
+        return np.add.reduceat(self.rewards, self.offsets[:-1])
+
+    def state_stats(self) -> tuple[np.ndarray, np.ndarray]:
+        mean = self.observations.mean(0, dtype=np.float64)
+        std = self.observations.std(0, dtype=np.float64)
+        return mean.astype(np.float32), np.maximum(std, 1e-6).astype(np.float32)
+
+    def gather(self, positions: np.ndarray, starts: np.ndarray, lengths: np.ndarray,
+               width: int | None = None) -> Batch:
+        """Segments ``[start, start + length)`` of episodes at ``positions``, left-padded to
+        ``width`` (default: the longest)."""
+        positions = np.asarray(positions, dtype=np.int64)
+        starts = np.asarray(starts, dtype=np.int64)
+        lengths = np.asarray(lengths, dtype=np.int64)
+        width = int(lengths.max()) if width is None else width
+        rel = np.arange(width)[None, :] - (width - lengths)[:, None]  # <0 is padding
+        mask = rel >= 0
+        steps = starts[:, None] + np.maximum(rel, 0)
+        flat = self.offsets[positions][:, None] + steps
+        states = self.observations[flat]
+        actions = self.actions[flat]
+        states[~mask] = 0.0
+        actions[~mask] = 0.0
+        return Batch(states, actions, np.where(mask, steps, 0), mask)
+
+    def sample_windows(self, rng: np.random.Generator, batch_size: int, context_len: int) -> Batch:
+        """Windows of up to K steps ending at a uniformly drawn step (so episodes are drawn in
+        proportion to their length); windows near an episode's start are left-padded."""
+        ends = rng.integers(0, self.num_steps, size=batch_size)
+        positions = np.searchsorted(self.offsets, ends, side="right") - 1
+        end_steps = ends - self.offsets[positions]
+        starts = np.maximum(end_steps - context_len + 1, 0)
+        return self.gather(positions, starts, end_steps - starts + 1, context_len)
+
+
+DEFAULT_DATASETS_PATH = os.path.join("~", ".minari", "datasets")
+
+
+def load_minari(spec: str) -> Any:
+    """Load a Minari dataset by id (``minari:`` prefix optional): local store first, then
+    Minari's own download. Raises one clear line when neither works."""
+    import minari
+
+    from oppo_sb.datasets import resolve_dataset_id
+
+    dataset_id = resolve_dataset_id(spec)
+    local = {d for d in minari.list_local_datasets()}
+    if dataset_id in local:
+        return minari.load_dataset(dataset_id)
+    try:
+        return minari.load_dataset(dataset_id, download=True)
+    except Exception as exc:  # network down, unknown remote id, server error
+        root = os.environ.get("MINARI_DATASETS_PATH", DEFAULT_DATASETS_PATH)
+        raise OPPOError(
+            f"dataset {dataset_id!r} is not in the local Minari store ({root}) and could not "
+            f"be downloaded ({type(exc).__name__}); build it locally with "
+            f"'oppo-sb datasets build' or set MINARI_DATASETS_PATH") from None
+
+
+def as_trajectory_dataset(dataset: Any) -> TrajectoryDataset:
+    """Accept a TrajectoryDataset, a MinariDataset or a dataset id string."""
+    if isinstance(dataset, TrajectoryDataset):
+        return dataset
+    if isinstance(dataset, (str, os.PathLike)):
+        return TrajectoryDataset.from_minari(load_minari(str(dataset)))
+    if hasattr(dataset, "iterate_episodes"):
+        return TrajectoryDataset.from_minari(dataset)
+    raise OPPOError(f"cannot read a dataset from {type(dataset).__name__}; pass a "
+                    "minari.MinariDataset, a Minari id string or a TrajectoryDataset")

@@ -1,0 +1,71 @@
+"""The rolling K-step context buffer behind ``OPPO.predict``'s ``state`` and ``HistoryWrapper``.
+
+Each row (one env) keeps the last K observations, actions and timesteps right-aligned: the
+newest step sits in slot K-1 and older steps shift left. ``lengths`` counts the steps seen
+since the row was last cleared, so slot k is real iff ``k >= K - min(length, K)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class ContextBuffer:
+    """observations (N,K,S), actions (N,K,A), timesteps (N,K) int64, lengths (N,) int64."""
+
+    observations: np.ndarray
+    actions: np.ndarray
+    timesteps: np.ndarray
+    lengths: np.ndarray
+
+    @classmethod
+    def empty(cls, n_envs: int, context_len: int, obs_dim: int, act_dim: int) -> ContextBuffer:
+        return cls(np.zeros((n_envs, context_len, obs_dim), np.float32),
+                   np.zeros((n_envs, context_len, act_dim), np.float32),
+                   np.zeros((n_envs, context_len), np.int64),
+                   np.zeros(n_envs, np.int64))
+
+    @classmethod
+    def from_state(cls, state: tuple[np.ndarray, ...]) -> ContextBuffer:
+        """A private copy of a ``predict`` state, so the caller's arrays are never changed."""
+        observations, actions, timesteps, lengths = (np.array(a) for a in state)
+        return cls(observations.astype(np.float32), actions.astype(np.float32),
+                   timesteps.astype(np.int64), lengths.astype(np.int64))
+
+    def as_state(self) -> tuple[np.ndarray, ...]:
+        return self.observations, self.actions, self.timesteps, self.lengths
+
+    @property
+    def context_len(self) -> int:
+        return int(self.observations.shape[1])
+
+    @property
+    def mask(self) -> np.ndarray:
+        """(N, K) bool: True on slots that hold a real step."""
+        filled = np.minimum(self.lengths, self.context_len)
+        return np.arange(self.context_len)[None, :] >= (self.context_len - filled)[:, None]
+
+    def clear(self, rows: np.ndarray) -> None:
+        """Forget the history of rows where ``rows`` (N,) bool is set."""
+        self.observations[rows] = 0.0
+        self.actions[rows] = 0.0
+        self.timesteps[rows] = 0
+        self.lengths[rows] = 0
+
+    def push(self, observations: np.ndarray) -> None:
+        """Start a new step in every row with its observation (N, S); its action is zero
+        until :meth:`record` fills it."""
+        self.observations[:, :-1] = self.observations[:, 1:]
+        self.actions[:, :-1] = self.actions[:, 1:]
+        self.timesteps[:, :-1] = self.timesteps[:, 1:]
+        self.observations[:, -1] = observations
+        self.actions[:, -1] = 0.0
+        self.timesteps[:, -1] = self.lengths
+        self.lengths += 1
+
+    def record(self, actions: np.ndarray) -> None:
+        """Store the actions (N, A) taken at the newest step."""
+        self.actions[:, -1] = actions

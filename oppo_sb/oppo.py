@@ -1,0 +1,622 @@
+"""OPPO: Offline Preference-guided Policy Optimization (Kang et al., ICML 2023).
+
+Three learned parts: the hindsight-information encoder ``encoder`` (I_theta), the contextual
+policy ``policy`` (pi(a | s, z)) and the optimal context ``z_star``. One training iteration
+(``train_step``) is the paper's Algorithm 1:
+
+1. encoder + policy step on  L_HIM + alpha * L_PM(z* fixed) + beta * L_norm
+2. z* step on L_PM, reusing step 1's embeddings (detached).
+
+At deployment the policy is conditioned on z* in every context token of its window.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn.functional as F
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
+from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.utils import configure_logger
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+
+from oppo_sb import __version__
+from oppo_sb.config import OPPOConfig
+from oppo_sb.data import Batch, TrajectoryDataset, as_trajectory_dataset
+from oppo_sb.errors import OPPOError
+from oppo_sb.history import ContextBuffer
+from oppo_sb.nets import ContextPolicy, HindsightEncoder
+from oppo_sb.preferences import PreferenceSet, as_preference_set
+from oppo_sb.save_util import box_from_json, box_to_json, model_path, read_model, write_model
+
+HISTORY_KEYS = ("observation", "action", "timestep", "mask")
+"""Keys of the observation dict that ``oppo_sb.envs.HistoryWrapper`` produces."""
+
+
+# ------------------------------------------------------------------------------------ losses
+def him_loss(predicted: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Hindsight information matching: MSE of reconstructed actions over real steps only.
+    predicted, actions (B,T,A); mask (B,T)."""
+    weights = mask.unsqueeze(-1).to(predicted.dtype)
+    squared = (predicted - actions).pow(2) * weights
+    return squared.sum() / (weights.sum() * predicted.shape[-1]).clamp_min(1.0)
+
+
+def preference_loss(z_star: torch.Tensor, z_pos: torch.Tensor, z_neg: torch.Tensor,
+                    weight: torch.Tensor, margin: float) -> torch.Tensor:
+    """Triplet loss max(l2(z*, z+) - l2(z*, z-) + m, 0), averaged over weighted pairs.
+    z_star (Z,), z_pos / z_neg (P,Z), weight (P,) in [0, 1]; ties have weight 0, and an
+    all-tie batch gives exactly zero."""
+    d_pos = (z_pos - z_star).norm(dim=-1)
+    d_neg = (z_neg - z_star).norm(dim=-1)
+    hinge = F.relu(d_pos - d_neg + margin)
+    return (hinge * weight).sum() / (weight > 0).sum().clamp_min(1)
+
+
+def norm_loss(z: torch.Tensor) -> torch.Tensor:
+    """(||z|| - 1)^2 averaged over the batch; keeps embeddings near the unit shell."""
+    return (z.norm(dim=-1) - 1.0).pow(2).mean()
+
+
+def order_pairs(z_i: torch.Tensor, z_j: torch.Tensor,
+                y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(z+, z-, weight) from a labelled pair: y = P(j preferred); weight |2y - 1|."""
+    j_better = (y > 0.5).unsqueeze(-1)
+    z_pos = torch.where(j_better, z_j, z_i)
+    z_neg = torch.where(j_better, z_i, z_j)
+    return z_pos, z_neg, (2 * y - 1).abs()
+
+
+# ------------------------------------------------------------------------------------- model
+class OPPO:
+    """OPPO with the stable-baselines3 model interface.
+
+    :param env: a gymnasium env or VecEnv (used for ``get_env`` and evaluation callbacks), or
+        an observation space, in which case ``action_space`` is required
+    :param action_space: the action space when ``env`` is a space
+    :param config: hyperparameters; keyword ``overrides`` replace single fields
+    :param seed: seeds network initialisation, sampling and dropout (same seed, same weights)
+    :param device: ``"cpu"``, ``"cuda"`` or ``"auto"``
+    :param verbose: 1 prints SB3 log tables to stdout
+    :param tensorboard_log: folder for tensorboard logs, or None
+    """
+
+    def __init__(self, env: Any, action_space: gym.spaces.Space[Any] | None = None,
+                 config: OPPOConfig | None = None, *, seed: int | None = None,
+                 device: str = "auto", verbose: int = 0, tensorboard_log: str | None = None,
+                 **overrides: Any) -> None:
+        self.env: VecEnv | None = None
+        if isinstance(env, gym.spaces.Space):
+            if action_space is None:
+                raise OPPOError("OPPO(observation_space, action_space): give the action space")
+            observation_space = env
+        else:
+            self.env = _as_vec_env(env)
+            observation_space, action_space = self.env.observation_space, self.env.action_space
+        observation_space = _base_observation_space(observation_space)
+        for name, space in (("observation", observation_space), ("action", action_space)):
+            if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
+                raise OPPOError(f"OPPO needs a flat Box {name} space, got {space}")
+        assert isinstance(observation_space, gym.spaces.Box)
+        assert isinstance(action_space, gym.spaces.Box)
+        if not (np.isfinite(action_space.low).all() and np.isfinite(action_space.high).all()):
+            raise OPPOError("OPPO needs a bounded action space (finite low and high); rescale "
+                            "actions, e.g. with gymnasium.wrappers.RescaleAction")
+        self.observation_space = observation_space
+        self.action_space = action_space
+        self.config = (config or OPPOConfig()).replace(**overrides) if overrides \
+            else (config or OPPOConfig())
+        self.seed = int(np.random.SeedSequence().entropy % 2**31) if seed is None else int(seed)
+        self.device = torch.device(
+            ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device)
+        self.verbose = verbose
+        self.tensorboard_log = tensorboard_log
+        self.num_timesteps = 0
+        self.dataset_id: str | None = None
+        self._env_spec: Any = None
+        self._custom_logger = False
+        self._logger: Logger | None = None
+        self._context: torch.Tensor | None = None
+
+        obs_dim, act_dim = observation_space.shape[0], action_space.shape[0]
+        self.state_mean = np.zeros(obs_dim, np.float32)
+        self.state_std = np.ones(obs_dim, np.float32)
+        self._stats_fitted = False
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(self.seed)
+            cfg = self.config
+            low = torch.as_tensor(action_space.low, dtype=torch.float32)
+            high = torch.as_tensor(action_space.high, dtype=torch.float32)
+            self.encoder = HindsightEncoder(obs_dim, act_dim, cfg).to(self.device)
+            self.policy = ContextPolicy(obs_dim, act_dim, cfg, low, high).to(self.device)
+            z0 = torch.randn(cfg.z_dim)
+            self.z_star = torch.nn.Parameter((z0 / z0.norm()).to(self.device))
+            self._torch_rng = torch.get_rng_state()
+        self._rng = np.random.default_rng(self.seed)
+        self.optimizer = torch.optim.AdamW(
+            [*self.encoder.parameters(), *self.policy.parameters()], lr=cfg.learning_rate,
+            weight_decay=cfg.weight_decay)
+        self.z_optimizer = torch.optim.AdamW([self.z_star], lr=cfg.z_star_lr,
+                                             weight_decay=cfg.z_star_weight_decay)
+
+    # ------------------------------------------------------------------ SB3 model interface
+    def get_env(self) -> VecEnv | None:
+        """The env given at construction, or the dataset's own env once ``learn`` saw one."""
+        if self.env is None and self._env_spec is not None:
+            self.env = DummyVecEnv([lambda: gym.make(self._env_spec)])
+        return self.env
+
+    def set_env(self, env: Any) -> None:
+        vec = _as_vec_env(env)
+        if _base_observation_space(vec.observation_space).shape != self.observation_space.shape \
+                or vec.action_space.shape != self.action_space.shape:
+            raise OPPOError("the env's spaces differ from the model's")
+        self.env = vec
+
+    def get_vec_normalize_env(self) -> None:
+        return None
+
+    @property
+    def logger(self) -> Logger:
+        if self._logger is None:
+            self._logger = configure_logger(self.verbose, self.tensorboard_log, "OPPO", True)
+        return self._logger
+
+    def set_logger(self, logger: Logger) -> None:
+        """Use a custom SB3 logger (e.g. ``stable_baselines3.common.logger.configure``)."""
+        self._logger = logger
+        self._custom_logger = True
+
+    # ------------------------------------------------------------------------------ learning
+    def learn(self, dataset: Any, preferences: Any, total_steps: int = 100_000,
+              callback: Any = None, log_interval: int = 100, tb_log_name: str = "OPPO",
+              reset_num_timesteps: bool = True, progress_bar: bool = False) -> OPPO:
+        """Train on ``dataset`` (MinariDataset, Minari id or TrajectoryDataset) with
+        ``preferences`` (an ``oppo-prefs`` path or PreferenceSet) for ``total_steps``
+        gradient steps. Callbacks see one ``on_step`` per gradient step."""
+        if total_steps < 0:
+            raise OPPOError(f"total_steps must be >= 0, got {total_steps}")
+        data = as_trajectory_dataset(dataset)
+        prefs = as_preference_set(preferences)
+        self._check_data(data, prefs)
+        if not self._stats_fitted and self.config.normalize_states:
+            self.state_mean, self.state_std = data.state_stats()
+        self._stats_fitted = True
+        self.dataset_id = data.dataset_id
+        if self.env is None and data.env_spec is not None:
+            self._env_spec = data.env_spec
+        train_prefs, val_prefs = self._split_preferences(prefs)
+        if reset_num_timesteps:
+            self.num_timesteps = 0
+        if not self._custom_logger:
+            self._logger = configure_logger(self.verbose, self.tensorboard_log, tb_log_name,
+                                            reset_num_timesteps)
+        callback = _as_callback(callback)
+        callback.init_callback(self)  # type: ignore[arg-type]
+        total = self.num_timesteps + total_steps if not reset_num_timesteps else total_steps
+        callback.on_training_start(locals(), globals())
+        with torch.random.fork_rng(devices=[]), _progress(progress_bar, total_steps) as bar:
+            torch.set_rng_state(self._torch_rng)
+            started, last = time.perf_counter(), self.num_timesteps
+            while self.num_timesteps < total:
+                metrics = self.train_step(data, train_prefs)
+                self.num_timesteps += 1
+                for key, value in metrics.items():
+                    self.logger.record_mean(f"train/{key}", value)
+                bar(metrics)
+                if log_interval > 0 and self.num_timesteps % log_interval == 0:
+                    elapsed = time.perf_counter() - started
+                    self._record_progress(val_prefs, data, (self.num_timesteps - last) / elapsed)
+                    started, last = time.perf_counter(), self.num_timesteps
+                if not callback.on_step():
+                    break
+            self._torch_rng = torch.get_rng_state()
+        callback.on_training_end()
+        return self
+
+    def _check_data(self, data: TrajectoryDataset, prefs: PreferenceSet) -> None:
+        if data.obs_dim != self.observation_space.shape[0] \
+                or data.act_dim != self.action_space.shape[0]:
+            raise OPPOError(f"the dataset has observations of size {data.obs_dim} and actions "
+                            f"of size {data.act_dim}, the model "
+                            f"{self.observation_space.shape[0]} and {self.action_space.shape[0]}"
+                            "; build the model from the dataset's spaces")
+        space = data.action_space
+        if isinstance(space, gym.spaces.Box) and not (
+                np.allclose(space.low, self.action_space.low)
+                and np.allclose(space.high, self.action_space.high)):
+            raise OPPOError("the dataset's action bounds differ from the model's action space; "
+                            "build the model from the dataset's spaces")
+        longest = int(data.lengths.max())
+        if longest > self.config.max_timestep:
+            raise OPPOError(f"the dataset has an episode of {longest} steps but max_timestep is "
+                            f"{self.config.max_timestep}; raise config.max_timestep")
+        prefs.validate(data)
+        longest_segment = int(prefs["length"].max())
+        if longest_segment > self.config.max_segment_len:
+            raise OPPOError(f"preference segments of {longest_segment} steps exceed "
+                            f"max_segment_len={self.config.max_segment_len}; raise it")
+
+    def _split_preferences(self, prefs: PreferenceSet
+                           ) -> tuple[PreferenceSet, PreferenceSet | None]:
+        held_out = prefs.split_mask()
+        if held_out is None:
+            n_val = int(len(prefs) * self.config.pref_val_fraction)
+            if n_val == 0:
+                return prefs, None
+            held_out = np.zeros(len(prefs), bool)
+            held_out[self._rng.permutation(len(prefs))[:n_val]] = True
+        if held_out.all():
+            raise OPPOError("every preference row is marked held-out by its split column; "
+                            "mark some rows as train")
+        val = prefs.subset(held_out) if held_out.any() else None
+        return prefs.subset(~held_out), val
+
+    def train_step(self, data: TrajectoryDataset, prefs: PreferenceSet) -> dict[str, float]:
+        """One iteration of Algorithm 1 on a sampled window batch and preference batch."""
+        cfg = self.config
+        self.encoder.train()
+        self.policy.train()
+        lr = cfg.learning_rate * min(1.0, (self.num_timesteps + 1) / max(cfg.warmup_steps, 1))
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+
+        window = self._to_torch(data.sample_windows(self._rng, cfg.batch_size, cfg.context_len))
+        rows = self._rng.integers(0, len(prefs), size=cfg.pref_batch_size)
+        seg_i, seg_j = self._pair_segments(data, prefs, rows)
+        y = torch.as_tensor(prefs["y"][rows], dtype=torch.float32, device=self.device)
+
+        # Step 1: encoder and policy.
+        z, z_i, z_j = self._encode_together(window, seg_i, seg_j)
+        predicted = self.policy(window.states, window.actions, z, window.timesteps, window.mask)
+        loss_him = him_loss(predicted, window.actions, window.mask)
+        z_pos, z_neg, weight = order_pairs(z_i, z_j, y)
+        loss_pm = preference_loss(self.z_star.detach(), z_pos, z_neg, weight, cfg.margin)
+        loss_norm = norm_loss(torch.cat([z, z_i, z_j]))
+        loss = loss_him + cfg.alpha * loss_pm + cfg.beta * loss_norm
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(
+            [*self.encoder.parameters(), *self.policy.parameters()], cfg.grad_clip)
+        self.optimizer.step()
+
+        # Step 2: z*, on the same embeddings with the encoder held fixed.
+        loss_z = preference_loss(self.z_star, z_pos.detach(), z_neg.detach(), weight, cfg.margin)
+        self.z_optimizer.zero_grad(set_to_none=True)
+        loss_z.backward()
+        self.z_optimizer.step()
+
+        with torch.no_grad():
+            accuracy = _preference_accuracy(self.z_star, z_pos, z_neg, weight)
+        return {"him_loss": loss_him.item(), "pm_loss": loss_pm.item(),
+                "norm_loss": loss_norm.item(), "z_star_loss": loss_z.item(),
+                "loss": loss.item(), "grad_norm": float(grad_norm), "learning_rate": lr,
+                "z_star_learning_rate": self.z_optimizer.param_groups[0]["lr"],
+                "pref_accuracy": accuracy}
+
+    def _encode_together(self, window: Batch, seg_i: Batch, seg_j: Batch
+                         ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Embeddings of the HIM windows and both sides of the pairs; one encoder call when
+        their widths agree."""
+        parts = (window, seg_i, seg_j)
+        if len({p.states.shape[1] for p in parts}) == 1:
+            joined = Batch(*(torch.cat([getattr(p, f) for p in parts]) for f in
+                             ("states", "actions", "timesteps", "mask")))
+            z_all = self.encoder(joined.states, joined.actions, joined.timesteps, joined.mask)
+            sizes = [p.states.shape[0] for p in parts]
+            z, z_i, z_j = torch.split(z_all, sizes)
+            return z, z_i, z_j
+        z, z_i, z_j = (self.encoder(p.states, p.actions, p.timesteps, p.mask) for p in parts)
+        return z, z_i, z_j
+
+    def _pair_segments(self, data: TrajectoryDataset, prefs: PreferenceSet,
+                       rows: np.ndarray) -> tuple[Batch, Batch]:
+        width = int(prefs["length"].max())
+        lengths = prefs["length"][rows]
+        return tuple(  # type: ignore[return-value]
+            self._to_torch(data.gather(
+                np.array([data.position(e) for e in prefs[f"episode_id_{side}"][rows]]),
+                prefs[f"start_{side}"][rows], lengths, width))
+            for side in ("i", "j"))
+
+    def _record_progress(self, val_prefs: PreferenceSet | None, data: TrajectoryDataset,
+                         steps_per_second: float) -> None:
+        if val_prefs is not None:
+            seg_i, seg_j = self._pair_segments(data, val_prefs, np.arange(len(val_prefs)))
+            y = torch.as_tensor(val_prefs["y"], dtype=torch.float32, device=self.device)
+            z_i, z_j = self._encode_batch(seg_i), self._encode_batch(seg_j)
+            z_pos, z_neg, weight = order_pairs(z_i, z_j, y)
+            self.logger.record("eval/pref_accuracy_heldout",
+                               _preference_accuracy(self.z_star.detach(), z_pos, z_neg, weight))
+        self.logger.record("time/iterations_per_second", steps_per_second)
+        self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
+        self.logger.dump(self.num_timesteps)
+
+    # ------------------------------------------------------------------------------ contexts
+    def _to_torch(self, batch: Batch) -> Batch:
+        """Normalise states and move a numpy batch to the model's device."""
+        states = (batch.states - self.state_mean) / self.state_std
+        states[~batch.mask] = 0.0
+        dev = self.device
+        timesteps = np.minimum(batch.timesteps, self.config.max_timestep - 1)
+        return Batch(torch.as_tensor(states, dtype=torch.float32, device=dev),
+                     torch.as_tensor(batch.actions, dtype=torch.float32, device=dev),
+                     torch.as_tensor(timesteps, dtype=torch.long, device=dev),
+                     torch.as_tensor(batch.mask, dtype=torch.bool, device=dev))
+
+    @torch.no_grad()
+    def _encode_batch(self, batch: Batch, chunk: int = 256) -> torch.Tensor:
+        self.encoder.eval()
+        parts = [self.encoder(batch.states[k:k + chunk], batch.actions[k:k + chunk],
+                              batch.timesteps[k:k + chunk], batch.mask[k:k + chunk])
+                 for k in range(0, batch.states.shape[0], chunk)]
+        return torch.cat(parts)
+
+    def encode(self, segments: Batch) -> np.ndarray:
+        """Embeddings z (B, Z) of raw (unnormalised) dataset segments, e.g. from
+        ``TrajectoryDataset.gather``."""
+        states = np.asarray(segments.states, dtype=np.float32)
+        if states.ndim != 3 or states.shape[-1] != self.observation_space.shape[0]:
+            raise OPPOError(f"segments must have states of shape (B, T, "
+                            f"{self.observation_space.shape[0]}), got {states.shape}")
+        if states.shape[1] > self.config.max_segment_len:
+            raise OPPOError(f"segments of {states.shape[1]} steps exceed max_segment_len="
+                            f"{self.config.max_segment_len}")
+        return self._encode_batch(self._to_torch(segments)).cpu().numpy()
+
+    @property
+    def context(self) -> np.ndarray:
+        """The context the policy is deployed with: z* unless :meth:`set_context` chose another."""
+        value = self.z_star if self._context is None else self._context
+        return value.detach().cpu().numpy().copy()
+
+    def set_context(self, z: np.ndarray | None) -> None:
+        """Deploy the policy with context ``z`` (Z,) instead of z*; ``None`` restores z*."""
+        self._context = None if z is None else self._check_context(z)
+
+    @contextmanager
+    def using_context(self, z: np.ndarray | None) -> Iterator[OPPO]:
+        """``with model.using_context(z_low): evaluate_policy(model, env)``."""
+        previous = self._context
+        self.set_context(z)
+        try:
+            yield self
+        finally:
+            self._context = previous
+
+    def _check_context(self, z: Any) -> torch.Tensor:
+        value = np.asarray(z, dtype=np.float32)
+        if value.shape != (self.config.z_dim,) or not np.isfinite(value).all():
+            raise OPPOError(f"a context must be {self.config.z_dim} finite numbers, got shape "
+                            f"{value.shape}")
+        return torch.as_tensor(value, device=self.device)
+
+    # ------------------------------------------------------------------------------ predict
+    def predict(self, observation: Any, state: tuple[np.ndarray, ...] | None = None,
+                episode_start: np.ndarray | None = None, deterministic: bool = True,
+                context: np.ndarray | None = None) -> tuple[np.ndarray, tuple[np.ndarray, ...]
+                                                            | None]:
+        """Action for one observation (S,) or a VecEnv batch (N, S), as SB3's ``predict``.
+
+        The K-step history travels in ``state`` (arrays: observations, actions, timesteps,
+        lengths); rows whose ``episode_start`` is set are cleared before the observation is
+        added. Observations from ``HistoryWrapper`` carry their own history and return
+        ``state=None``. The policy is deterministic, so ``deterministic`` changes nothing.
+        """
+        if isinstance(observation, dict):
+            return self._predict_history(observation, context), None
+        obs = np.asarray(observation, dtype=np.float32)
+        obs_dim = self.observation_space.shape[0]
+        single = obs.ndim == 1
+        if obs.shape[-1:] != (obs_dim,) or obs.ndim not in (1, 2):
+            raise OPPOError(f"observation has shape {obs.shape}; expected ({obs_dim},) or "
+                            f"(n_envs, {obs_dim})")
+        obs = obs.reshape(-1, obs_dim)
+        if state is None:
+            buffer = ContextBuffer.empty(len(obs), self.config.context_len, obs_dim,
+                                         self.action_space.shape[0])
+        else:
+            buffer = ContextBuffer.from_state(state)
+            if buffer.observations.shape[:2] != (len(obs), self.config.context_len):
+                raise OPPOError(f"state holds {buffer.observations.shape[0]} envs of "
+                                f"{buffer.observations.shape[1]} steps but the observation "
+                                f"batch has {len(obs)} envs; pass state=None to start afresh")
+        if episode_start is not None:
+            buffer.clear(np.asarray(episode_start, dtype=bool).reshape(-1))
+        buffer.push(obs)
+        actions = self._act(buffer.observations, buffer.actions, buffer.timesteps, buffer.mask,
+                            context)
+        buffer.record(actions)
+        return (actions[0] if single else actions), buffer.as_state()
+
+    def _predict_history(self, observation: dict[str, Any], context: Any) -> np.ndarray:
+        missing = [k for k in HISTORY_KEYS if k not in observation]
+        if missing:
+            raise OPPOError(f"a dict observation must come from HistoryWrapper (keys "
+                            f"{', '.join(HISTORY_KEYS)}); missing {', '.join(missing)}")
+        obs = np.asarray(observation["observation"], dtype=np.float32)
+        single = obs.ndim == 2
+        shape = (self.config.context_len, self.observation_space.shape[0])
+        if obs.shape[-2:] != shape:
+            raise OPPOError(f"HistoryWrapper observation has shape {obs.shape}; the model "
+                            f"expects (..., {shape[0]}, {shape[1]}): use context_len="
+                            f"{shape[0]}")
+        K, S, A = self.config.context_len, shape[1], self.action_space.shape[0]
+        obs = obs.reshape(-1, K, S)
+        acts = np.asarray(observation["action"], dtype=np.float32).reshape(-1, K, A)
+        steps = np.asarray(observation["timestep"]).astype(np.int64).reshape(-1, K)
+        mask = np.asarray(observation["mask"]).astype(bool).reshape(-1, K)
+        actions = self._act(obs, acts, steps, mask, context)
+        return actions[0] if single else actions
+
+    @torch.no_grad()
+    def _act(self, observations: np.ndarray, actions: np.ndarray, timesteps: np.ndarray,
+             mask: np.ndarray, context: Any) -> np.ndarray:
+        if not np.isfinite(observations).all():
+            raise OPPOError("observation contains NaN or inf")
+        self.policy.eval()
+        batch = self._to_torch(Batch(observations, actions, timesteps, mask))
+        if context is not None:
+            z = self._check_context(context)
+        else:
+            z = self.z_star if self._context is None else self._context
+        z = z.expand(batch.states.shape[0], -1)
+        predicted = self.policy(batch.states, batch.actions, z, batch.timesteps, batch.mask)
+        return predicted[:, -1].cpu().numpy()
+
+    # ---------------------------------------------------------------------------- model files
+    def save(self, path: str | Path) -> Path:
+        """Write the model to a zip (``.zip`` added when the path has no suffix)."""
+        data = {
+            "oppo_sb_version": __version__,
+            "config": self.config.to_dict(),
+            "observation_space": box_to_json(self.observation_space),
+            "action_space": box_to_json(self.action_space),
+            "state_mean": self.state_mean.tolist(),
+            "state_std": self.state_std.tolist(),
+            "stats_fitted": self._stats_fitted,
+            "num_timesteps": self.num_timesteps,
+            "seed": self.seed,
+            "dataset_id": self.dataset_id,
+            "rng_state": self._rng.bit_generator.state,
+        }
+        weights = {**{f"encoder.{k}": v for k, v in self.encoder.state_dict().items()},
+                   **{f"policy.{k}": v for k, v in self.policy.state_dict().items()},
+                   "z_star": self.z_star.data}
+        optimizer = {"torch_rng": self._torch_rng,
+                     **_optimizer_tensors("encoder_policy", self.optimizer),
+                     **_optimizer_tensors("z_star", self.z_optimizer)}
+        return write_model(path, data, weights, optimizer)
+
+    @classmethod
+    def load(cls, path: str | Path, env: Any = None, device: str = "auto",
+             **kwargs: Any) -> OPPO:
+        """Read a model written by :meth:`save` (no pickle is involved)."""
+        data, weights, optimizer = read_model(path)
+        try:
+            config = OPPOConfig.from_dict(data["config"])
+            obs_space = box_from_json(data["observation_space"])
+            act_space = box_from_json(data["action_space"])
+            model = cls(obs_space, act_space, config, seed=int(data["seed"]), device=device,
+                        **kwargs)
+            model.encoder.load_state_dict(_strip("encoder.", weights))
+            model.policy.load_state_dict(_strip("policy.", weights))
+            model.z_star.data.copy_(weights["z_star"])
+            model.state_mean = np.asarray(data["state_mean"], dtype=np.float32)
+            model.state_std = np.asarray(data["state_std"], dtype=np.float32)
+            model._stats_fitted = bool(data["stats_fitted"])
+            model.num_timesteps = int(data["num_timesteps"])
+            model.dataset_id = data["dataset_id"]
+            model._rng.bit_generator.state = data["rng_state"]
+            model._torch_rng = optimizer["torch_rng"]
+            _load_optimizer("encoder_policy", model.optimizer, optimizer)
+            _load_optimizer("z_star", model.z_optimizer, optimizer)
+        except OPPOError:
+            raise
+        except (KeyError, RuntimeError, ValueError, TypeError) as exc:
+            raise OPPOError(f"{model_path(path)} does not match this oppo-sb's model layout "
+                            f"({type(exc).__name__}: {str(exc).splitlines()[0][:120]})") from None
+        if env is not None:
+            model.set_env(env)
+        return model
+
+
+def _preference_accuracy(z_star: torch.Tensor, z_pos: torch.Tensor, z_neg: torch.Tensor,
+                         weight: torch.Tensor) -> float:
+    """Share of non-tie pairs whose preferred segment is nearer to z*."""
+    decided = weight > 0
+    if not bool(decided.any()):
+        return float("nan")
+    nearer = (z_pos - z_star).norm(dim=-1) < (z_neg - z_star).norm(dim=-1)
+    return float(nearer[decided].float().mean())
+
+
+def _optimizer_tensors(prefix: str, optimizer: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
+    out = {}
+    for index, state in optimizer.state_dict()["state"].items():
+        for key, value in state.items():
+            out[f"{prefix}.{index}.{key}"] = torch.as_tensor(value)
+    return out
+
+
+def _load_optimizer(prefix: str, optimizer: torch.optim.Optimizer,
+                    tensors: dict[str, torch.Tensor]) -> None:
+    state: dict[int, dict[str, torch.Tensor]] = {}
+    for name, value in tensors.items():
+        head, _, rest = name.partition(".")
+        if head != prefix:
+            continue
+        index, _, key = rest.partition(".")
+        state.setdefault(int(index), {})[key] = value
+    if state:
+        optimizer.load_state_dict({"state": state,
+                                   "param_groups": optimizer.state_dict()["param_groups"]})
+
+
+def _strip(prefix: str, tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
+
+
+def _base_observation_space(space: gym.spaces.Space[Any]) -> gym.spaces.Space[Any]:
+    """The per-step observation space, also for envs wrapped in ``HistoryWrapper``."""
+    if isinstance(space, gym.spaces.Dict) and set(HISTORY_KEYS) <= set(space.spaces):
+        inner = space.spaces["observation"]
+        assert isinstance(inner, gym.spaces.Box)
+        return gym.spaces.Box(inner.low[-1], inner.high[-1], inner.shape[1:], inner.dtype.type)
+    return space
+
+
+def _as_vec_env(env: Any) -> VecEnv:
+    if isinstance(env, VecEnv):
+        return env
+    if isinstance(env, gym.Env):
+        return DummyVecEnv([lambda: env])
+    raise OPPOError(f"expected a gymnasium Env, a VecEnv or a Space, got {type(env).__name__}")
+
+
+def _as_callback(callback: Any) -> BaseCallback:
+    if callback is None:
+        return CallbackList([])
+    if isinstance(callback, list):
+        return CallbackList(callback)
+    if isinstance(callback, BaseCallback):
+        return callback
+    if callable(callback):
+        return ConvertCallback(callback)
+    raise OPPOError(f"callback must be a BaseCallback, a list of them or a function, got "
+                    f"{type(callback).__name__}")
+
+
+@contextmanager
+def _progress(enabled: bool, total: int) -> Iterator[Any]:
+    """A rich progress bar in gradient steps (SB3's own bar counts env steps)."""
+    if not enabled:
+        yield lambda metrics: None
+        return
+    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
+                               TimeElapsedColumn, TimeRemainingColumn)
+
+    columns = (TextColumn("[bold]OPPO"), BarColumn(), MofNCompleteColumn(),
+               TextColumn("{task.fields[rate]:.1f} it/s"), TextColumn("{task.fields[info]}"),
+               TimeElapsedColumn(), TimeRemainingColumn())
+    with Progress(*columns, refresh_per_second=4) as progress:
+        task = progress.add_task("train", total=total, rate=0.0, info="")
+        started = time.perf_counter()
+
+        def update(metrics: dict[str, float]) -> None:
+            done = progress.tasks[0].completed + 1
+            rate = done / max(time.perf_counter() - started, 1e-9)
+            info = f"him {metrics['him_loss']:.4f} pm {metrics['pm_loss']:.3f}"
+            progress.update(task, advance=1, rate=rate, info=info)
+
+        yield update
+
+
+__all__ = ["OPPO", "him_loss", "norm_loss", "order_pairs", "preference_loss"]

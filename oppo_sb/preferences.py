@@ -1,0 +1,336 @@
+"""Preference labels in the ``oppo-prefs`` format and a scripted teacher.
+
+A set is a folder with ``metadata.json`` and ``pairs.csv`` (or ``pairs.npz`` /
+``pairs.parquet``), or a ``.zip`` holding the same two files. Each row compares segment i
+``[start_i, start_i + length)`` of episode ``episode_id_i`` with segment j; ``y`` is
+P(segment j preferred): 1 means j is better, 0 means i is better, 0.5 is a tie.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import shutil
+import tempfile
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from oppo_sb.data import TrajectoryDataset
+from oppo_sb.errors import OPPOError
+
+FORMAT_NAME = "oppo-prefs"
+FORMAT_VERSION = 1
+INT_COLUMNS = ("episode_id_i", "start_i", "episode_id_j", "start_j", "length")
+COLUMNS = (*INT_COLUMNS, "y")
+OPTIONAL_COLUMNS = ("annotator_id", "query_id", "split")
+HELD_OUT_SPLITS = ("val", "valid", "validation", "test")
+
+
+@dataclass
+class PreferenceSet:
+    """Labelled segment pairs pointing into one dataset (see the module docstring).
+
+    :param pairs: column name -> 1-D array; the six required columns and any optional ones
+    :param metadata: the ``metadata.json`` mapping
+    """
+
+    pairs: dict[str, np.ndarray]
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        missing = [c for c in COLUMNS if c not in self.pairs]
+        if missing:
+            raise OPPOError(f"preference pairs lack column(s) {', '.join(missing)}; required "
+                            f"columns are {', '.join(COLUMNS)}")
+        extra = sorted(set(self.pairs) - set(COLUMNS) - set(OPTIONAL_COLUMNS))
+        if extra:
+            raise OPPOError(f"unknown preference column(s) {', '.join(extra)}; optional columns "
+                            f"are {', '.join(OPTIONAL_COLUMNS)}")
+        n = len(self.pairs["y"])
+        for name in COLUMNS:
+            values = np.asarray(self.pairs[name])
+            if values.ndim != 1 or len(values) != n:
+                raise OPPOError(f"preference column {name} must be 1-D with {n} rows")
+            if name in INT_COLUMNS:
+                if not np.issubdtype(values.dtype, np.integer):
+                    raise OPPOError(f"preference column {name} must hold integers")
+                values = values.astype(np.int64)
+            else:
+                values = values.astype(np.float64)
+            self.pairs[name] = values
+        for name in OPTIONAL_COLUMNS:
+            if name in self.pairs:
+                self.pairs[name] = np.asarray(self.pairs[name]).astype(str)
+        self._check_rows()
+
+    def __len__(self) -> int:
+        return len(self.pairs["y"])
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.pairs[name]
+
+    @classmethod
+    def create(cls, episode_id_i: Any, start_i: Any, episode_id_j: Any, start_j: Any,
+               length: Any, y: Any, dataset: TrajectoryDataset, source: str = "human",
+               teacher: dict[str, Any] | None = None, **optional: Any) -> PreferenceSet:
+        """Build a set for ``dataset`` from columns, filling in the metadata."""
+        pairs = {"episode_id_i": np.asarray(episode_id_i), "start_i": np.asarray(start_i),
+                 "episode_id_j": np.asarray(episode_id_j), "start_j": np.asarray(start_j),
+                 "length": np.broadcast_to(np.asarray(length), np.shape(y)).copy(),
+                 "y": np.asarray(y, dtype=np.float64)}
+        pairs.update({k: np.asarray(v) for k, v in optional.items()})
+        return cls(pairs, dataset_metadata(dataset, source, teacher or {}))
+
+    # ----------------------------------------------------------------------------- checks
+    def _check_rows(self) -> None:
+        p = self.pairs
+        checks = (
+            (~np.isfinite(p["y"]) | (p["y"] < 0) | (p["y"] > 1), "y must be in [0, 1]"),
+            (p["length"] < 1, "length must be >= 1"),
+            ((p["start_i"] < 0) | (p["start_j"] < 0), "start must be >= 0"),
+        )
+        for bad, message in checks:
+            if bad.any():
+                row = int(np.argmax(bad))
+                raise OPPOError(f"preference row {row}: {message} ({self._describe(row)})")
+        if self.metadata:
+            _check_metadata(self.metadata)
+
+    def _describe(self, row: int) -> str:
+        return ", ".join(f"{c}={self.pairs[c][row]}" for c in COLUMNS)
+
+    def validate(self, dataset: TrajectoryDataset) -> None:
+        """Check that every row points inside ``dataset`` and that the set was made for it."""
+        if len(self) == 0:
+            raise OPPOError("the preference set is empty; label at least one pair "
+                            "(e.g. with 'oppo-sb label')")
+        meta = self.metadata
+        expected = meta.get("dataset_id")
+        if expected and dataset.dataset_id and expected != dataset.dataset_id:
+            raise OPPOError(f"the preference set was made for dataset {expected!r}, not "
+                            f"{dataset.dataset_id!r}; pass the matching dataset or relabel")
+        for key, actual in (("dataset_total_episodes", dataset.num_episodes),
+                            ("dataset_total_steps", dataset.num_steps)):
+            if key in meta and int(meta[key]) != actual:
+                raise OPPOError(f"the preference set expects {key.removeprefix('dataset_')} = "
+                                f"{meta[key]} but the dataset has {actual}; it was made for "
+                                "another version of the dataset")
+        known = dataset.episode_ids
+        order = np.argsort(known)
+        for side in ("i", "j"):
+            ids = self.pairs[f"episode_id_{side}"]
+            slot = np.clip(np.searchsorted(known[order], ids), 0, len(known) - 1)
+            found = known[order][slot] == ids
+            if not found.all():
+                row = int(np.argmax(~found))
+                raise OPPOError(f"preference row {row}: episode_id_{side}={ids[row]} is not in "
+                                f"the dataset ({self._describe(row)})")
+            ep_len = dataset.lengths[order[slot]]
+            over = self.pairs[f"start_{side}"] + self.pairs["length"] > ep_len
+            if over.any():
+                row = int(np.argmax(over))
+                raise OPPOError(f"preference row {row}: start_{side} + length exceeds the "
+                                f"episode's {ep_len[row]} steps ({self._describe(row)})")
+
+    def split_mask(self) -> np.ndarray | None:
+        """Rows marked held-out by the optional ``split`` column, or None without one."""
+        if "split" not in self.pairs:
+            return None
+        return np.isin(np.char.lower(self.pairs["split"]), HELD_OUT_SPLITS)
+
+    def subset(self, rows: np.ndarray) -> PreferenceSet:
+        return PreferenceSet({k: v[rows] for k, v in self.pairs.items()}, dict(self.metadata))
+
+    # ------------------------------------------------------------------------------- I/O
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """Write a folder (``pairs.csv`` + ``metadata.json``), or one ``.zip`` if the path ends
+        in .zip. The target appears whole or not at all."""
+        if not self.metadata:
+            raise OPPOError("the preference set has no metadata; build it with "
+                            "PreferenceSet.create(..., dataset=...) or scripted_preferences")
+        target = Path(path)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        files = {"metadata.json": json.dumps(self.metadata, indent=2).encode(),
+                 "pairs.csv": self._csv_bytes()}
+        if target.suffix == ".zip":
+            fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.")
+            with os.fdopen(fd, "wb") as fh, zipfile.ZipFile(fh, "w", zipfile.ZIP_DEFLATED) as zf:
+                for name, data in files.items():
+                    zf.writestr(name, data)
+            os.replace(tmp, target)
+            return target
+        if target.exists() and not (target / "metadata.json").exists():
+            raise OPPOError(f"{target} exists and is not a preference set; choose another path")
+        tmp_dir = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}."))
+        for name, data in files.items():
+            (tmp_dir / name).write_bytes(data)
+        if target.exists():
+            shutil.rmtree(target)
+        os.replace(tmp_dir, target)
+        return target
+
+    def _csv_bytes(self) -> bytes:
+        columns = [*COLUMNS, *(c for c in OPTIONAL_COLUMNS if c in self.pairs)]
+        buffer = io.StringIO()
+        writer = csv.writer(buffer, lineterminator="\n")
+        writer.writerow(columns)
+        values = [self.pairs[c].tolist() for c in columns]
+        writer.writerows(zip(*values, strict=True))
+        return buffer.getvalue().encode()
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> PreferenceSet:
+        """Read a folder or ``.zip`` written by :meth:`save` (CSV, NPZ or Parquet pairs)."""
+        source = Path(path)
+        if not source.exists():
+            raise OPPOError(f"preference set {source} does not exist; create one with "
+                            "'oppo-sb label' or PreferenceSet.save")
+        if source.is_dir():
+            files = {p.name: p.read_bytes() for p in source.iterdir() if p.is_file()}
+        elif zipfile.is_zipfile(source):
+            with zipfile.ZipFile(source) as zf:
+                files = {Path(n).name: zf.read(n) for n in zf.namelist() if not n.endswith("/")}
+        else:
+            raise OPPOError(f"{source} is neither a preference folder nor a .zip of one")
+        if "metadata.json" not in files:
+            raise OPPOError(f"{source} has no metadata.json; it is not an oppo-prefs set")
+        try:
+            metadata = json.loads(files["metadata.json"])
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise OPPOError(f"{source}/metadata.json is not valid JSON ({exc})") from None
+        if not isinstance(metadata, dict):
+            raise OPPOError(f"{source}/metadata.json must hold a JSON object")
+        _check_metadata(metadata)
+        if "pairs.csv" in files:
+            pairs = _read_csv(files["pairs.csv"])
+        elif "pairs.npz" in files:
+            pairs = _read_npz(files["pairs.npz"])
+        elif "pairs.parquet" in files:
+            pairs = _read_parquet(files["pairs.parquet"])
+        else:
+            raise OPPOError(f"{source} has no pairs.csv, pairs.npz or pairs.parquet")
+        return cls(pairs, metadata)
+
+
+def dataset_metadata(dataset: TrajectoryDataset, source: str,
+                     teacher: dict[str, Any]) -> dict[str, Any]:
+    return {"format": FORMAT_NAME, "version": FORMAT_VERSION,
+            "dataset_id": dataset.dataset_id, "dataset_total_episodes": dataset.num_episodes,
+            "dataset_total_steps": dataset.num_steps, "source": source, "teacher": teacher}
+
+
+def _check_metadata(meta: dict[str, Any]) -> None:
+    if meta.get("format") != FORMAT_NAME:
+        raise OPPOError(f"metadata format is {meta.get('format')!r}, expected {FORMAT_NAME!r}")
+    if meta.get("version") != FORMAT_VERSION:
+        raise OPPOError(f"oppo-prefs version {meta.get('version')!r} is not supported (this "
+                        f"oppo-sb reads version {FORMAT_VERSION}); upgrade oppo-sb")
+    if meta.get("source") not in ("scripted", "human"):
+        raise OPPOError(f"metadata source must be 'scripted' or 'human', not "
+                        f"{meta.get('source')!r}")
+
+
+def _read_csv(data: bytes) -> dict[str, np.ndarray]:
+    reader = csv.reader(io.StringIO(data.decode("utf-8-sig")))
+    try:
+        header = [h.strip() for h in next(reader)]
+    except StopIteration:
+        raise OPPOError("pairs.csv is empty; it needs a header row") from None
+    missing = [c for c in COLUMNS if c not in header]
+    if missing:
+        raise OPPOError(f"pairs.csv lacks column(s) {', '.join(missing)}")
+    columns: dict[str, list[Any]] = {h: [] for h in header}
+    for row_number, row in enumerate(reader):
+        if not row:
+            continue
+        if len(row) != len(header):
+            raise OPPOError(f"pairs.csv row {row_number} has {len(row)} fields, the header "
+                            f"has {len(header)}")
+        for name, value in zip(header, row, strict=True):
+            try:
+                if name in INT_COLUMNS:
+                    columns[name].append(int(value))
+                elif name == "y":
+                    columns[name].append(float(value))
+                else:
+                    columns[name].append(value)
+            except ValueError:
+                kind = "an integer" if name in INT_COLUMNS else "a number"
+                raise OPPOError(f"pairs.csv row {row_number}: {name}={value!r} is not "
+                                f"{kind}") from None
+    return {k: np.asarray(v, dtype=np.int64 if k in INT_COLUMNS else None)
+            for k, v in columns.items()}
+
+
+def _read_npz(data: bytes) -> dict[str, np.ndarray]:
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+            return {k: npz[k] for k in npz.files}
+    except ValueError as exc:
+        raise OPPOError(f"pairs.npz cannot be read without pickle ({exc})") from None
+
+
+def _read_parquet(data: bytes) -> dict[str, np.ndarray]:
+    try:
+        import pyarrow.parquet as pq
+    except ImportError:
+        raise OPPOError("pairs.parquet needs pyarrow: pip install pyarrow") from None
+    table = pq.read_table(io.BytesIO(data))
+    return {name: table.column(name).to_numpy() for name in table.column_names}
+
+
+def scripted_preferences(dataset: TrajectoryDataset, num_queries: int = 500,
+                         segment_len: int = 20, tie_threshold: float = 0.0,
+                         mistake_rate: float = 0.0, gamma: float = 1.0,
+                         seed: int = 0) -> PreferenceSet:
+    """Label ``num_queries`` random segment pairs by their true (discounted) return.
+
+    :param segment_len: steps per segment; episodes shorter than this are never sampled
+    :param tie_threshold: returns closer than this (absolute) are a tie, y = 0.5
+    :param mistake_rate: probability of flipping a non-tie label (BPref's mistake teacher)
+    :param gamma: discount of rewards within a segment (1 = plain sum)
+    """
+    if dataset.rewards is None:
+        raise OPPOError("the scripted teacher needs a dataset with rewards")
+    if num_queries < 1:
+        raise OPPOError(f"num_queries must be >= 1, got {num_queries}")
+    if not 0 <= mistake_rate <= 1 or tie_threshold < 0 or not 0 < gamma <= 1:
+        raise OPPOError("need 0 <= mistake_rate <= 1, tie_threshold >= 0, 0 < gamma <= 1")
+    starts_per_episode = dataset.lengths - segment_len + 1
+    eligible = np.nonzero(starts_per_episode > 0)[0]
+    if len(eligible) == 0:
+        raise OPPOError(f"no episode has {segment_len} steps (the longest has "
+                        f"{dataset.lengths.max()}); choose a smaller segment_len")
+    rng = np.random.default_rng(seed)
+    weights = starts_per_episode[eligible] / starts_per_episode[eligible].sum()
+    pos = rng.choice(eligible, size=(2, num_queries), p=weights)
+    starts = (rng.random((2, num_queries)) * starts_per_episode[pos]).astype(np.int64)
+    discount = gamma ** np.arange(segment_len)
+    flat = dataset.offsets[pos][..., None] + starts[..., None] + np.arange(segment_len)
+    returns = (dataset.rewards[flat] * discount).sum(-1)
+    y = (returns[1] > returns[0]).astype(np.float64)
+    flip = rng.random(num_queries) < mistake_rate
+    y[flip] = 1.0 - y[flip]
+    y[np.abs(returns[1] - returns[0]) <= tie_threshold] = 0.5
+    teacher = {"kind": "return", "num_queries": num_queries, "segment_len": segment_len,
+               "tie_threshold": tie_threshold, "mistake_rate": mistake_rate, "gamma": gamma,
+               "seed": seed}
+    return PreferenceSet.create(dataset.episode_ids[pos[0]], starts[0],
+                                dataset.episode_ids[pos[1]], starts[1], segment_len, y,
+                                dataset, source="scripted", teacher=teacher,
+                                query_id=np.arange(num_queries))
+
+
+def as_preference_set(preferences: Any) -> PreferenceSet:
+    if isinstance(preferences, PreferenceSet):
+        return preferences
+    if isinstance(preferences, (str, os.PathLike)):
+        return PreferenceSet.load(preferences)
+    raise OPPOError(f"cannot read preferences from {type(preferences).__name__}; pass a path "
+                    "to an oppo-prefs set or a PreferenceSet")
