@@ -252,7 +252,9 @@ class OPPO:
             if n_val == 0:
                 return prefs, None
             held_out = np.zeros(len(prefs), bool)
-            held_out[self._rng.permutation(len(prefs))[:n_val]] = True
+            # Seeded apart from the sampling stream, so a resumed run holds out the same rows.
+            order = np.random.default_rng(self.seed).permutation(len(prefs))
+            held_out[order[:n_val]] = True
         if held_out.all():
             raise OPPOError("every preference row is marked held-out by its split column; "
                             "mark some rows as train")

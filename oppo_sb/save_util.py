@@ -105,7 +105,7 @@ def box_to_json(space: gym.spaces.Space[Any]) -> dict[str, Any]:
 def box_from_json(data: dict[str, Any]) -> gym.spaces.Box:
     if data.get("type") != "Box":
         raise OPPOError(f"unsupported space in model file: {data.get('type')!r}")
-    shape = tuple(data["shape"])
-    low = np.array([float(v) for v in data["low"]], dtype=np.float64).reshape(shape)
-    high = np.array([float(v) for v in data["high"]], dtype=np.float64).reshape(shape)
-    return gym.spaces.Box(low, high, shape, dtype=np.dtype(data["dtype"]).type)
+    shape, dtype = tuple(data["shape"]), np.dtype(data["dtype"])
+    low = np.array([float(v) for v in data["low"]], dtype=dtype).reshape(shape)
+    high = np.array([float(v) for v in data["high"]], dtype=dtype).reshape(shape)
+    return gym.spaces.Box(low, high, shape, dtype=dtype.type)

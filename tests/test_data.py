@@ -1,0 +1,85 @@
+import numpy as np
+import pytest
+
+from oppo_sb import OPPOError, TrajectoryDataset
+from oppo_sb.data import as_trajectory_dataset, load_minari
+from oppo_sb.envs.recording import write_minari
+from oppo_sb.envs.toy import behaviour_episodes
+
+
+def _episodes(lengths, obs_dim=3):
+    rng = np.random.default_rng(0)
+    obs = [rng.normal(size=(n, obs_dim)).astype(np.float32) for n in lengths]
+    act = [rng.uniform(-1, 1, size=(n, 2)).astype(np.float32) for n in lengths]
+    return obs, act
+
+
+def test_windows_are_left_padded_and_aligned():
+    obs, act = _episodes([3, 10])
+    ds = TrajectoryDataset(obs, act)
+    batch = ds.sample_windows(np.random.default_rng(0), 256, 5)
+    assert batch.states.shape == (256, 5, 3) and batch.mask.shape == (256, 5)
+    for k in range(256):
+        n = int(batch.mask[k].sum())
+        assert batch.mask[k, 5 - n:].all() and not batch.mask[k, :5 - n].any()
+        end = int(batch.timesteps[k, -1])
+        episode = next(e for e in range(2) if np.allclose(
+            obs[e][end] if end < len(obs[e]) else np.nan, batch.states[k, -1]))
+        assert np.allclose(batch.actions[k, -1], act[episode][end])
+        assert (batch.states[k, ~batch.mask[k]] == 0).all()
+
+
+def test_windows_sample_episodes_in_proportion_to_length():
+    obs, act = _episodes([10, 90])
+    ds = TrajectoryDataset(obs, act)
+    batch = ds.sample_windows(np.random.default_rng(1), 20_000, 4)
+    from_short = np.isin(batch.states[:, -1, 0], obs[0][:, 0]).mean()
+    assert abs(from_short - 0.1) < 0.02
+
+
+def test_gather_reads_the_exact_segment():
+    obs, act = _episodes([8, 12])
+    ds = TrajectoryDataset(obs, act, episode_ids=[7, 3])
+    seg = ds.gather(np.array([ds.position(3)]), np.array([4]), np.array([5]), width=6)
+    assert not seg.mask[0, 0] and seg.mask[0, 1:].all()
+    assert np.allclose(seg.states[0, 1:], obs[1][4:9])
+    assert seg.timesteps[0, 1:].tolist() == [4, 5, 6, 7, 8]
+
+
+def test_nan_is_rejected_with_its_episode():
+    obs, act = _episodes([4, 4])
+    obs[1][2, 0] = np.nan
+    with pytest.raises(OPPOError, match="NaN or inf.*episode id 1, step 2"):
+        TrajectoryDataset(obs, act)
+
+
+def test_misaligned_episode_is_rejected():
+    obs, act = _episodes([4])
+    with pytest.raises(OPPOError, match="5 observations but 4 actions"):
+        TrajectoryDataset([np.vstack([obs[0], obs[0][:1]])], act)
+
+
+def test_minari_observations_are_aligned_to_actions(minari_store):
+    ep = behaviour_episodes(4, seed=3)
+    write_minari("oppo-sb/pointgoal/align-v0", ep["observations"], ep["actions"], ep["rewards"],
+                 env="oppo_sb/PointGoal-v0")
+    ds = as_trajectory_dataset("minari:oppo-sb/pointgoal/align-v0")
+    assert ds.num_steps == sum(len(a) for a in ep["actions"])
+    for k in range(4):
+        sl = slice(ds.offsets[k], ds.offsets[k + 1])
+        assert np.allclose(ds.observations[sl], ep["observations"][k][:-1])
+        assert np.allclose(ds.actions[sl], ep["actions"][k])
+        assert np.allclose(ds.rewards[sl], ep["rewards"][k])
+    assert ds.dataset_id == "oppo-sb/pointgoal/align-v0"
+    assert ds.env_spec.id == "oppo_sb/PointGoal-v0"
+
+
+def test_missing_dataset_offline_names_the_local_build(minari_store, monkeypatch):
+    import minari
+
+    def no_network(*args, **kwargs):
+        raise ConnectionError("no network")
+
+    monkeypatch.setattr(minari, "load_dataset", no_network)
+    with pytest.raises(OPPOError, match="oppo-sb datasets build"):
+        load_minari("minari:hopper-medium")

@@ -1,0 +1,75 @@
+import torch
+
+from oppo_sb import OPPOConfig
+from oppo_sb.nets import ContextPolicy, HindsightEncoder, Transformer
+
+CFG = OPPOConfig(n_layer=2, embed_dim=16, encoder_heads=2, z_dim=4, dropout=0.0,
+                 max_timestep=50)
+
+
+def _inputs(B=3, T=6, S=5, A=2):
+    g = torch.Generator().manual_seed(0)
+    return (torch.randn(B, T, S, generator=g), torch.randn(B, T, A, generator=g),
+            torch.arange(T).repeat(B, 1), torch.ones(B, T, dtype=torch.bool))
+
+
+def test_encoder_ignores_padded_steps():
+    enc = HindsightEncoder(5, 2, CFG).eval()
+    s, a, t, m = _inputs()
+    m[:, :2] = False
+    z = enc(s, a, t, m)
+    s2, a2 = s.clone(), a.clone()
+    s2[:, :2] = 100.0
+    a2[:, :2] = -100.0
+    assert torch.allclose(z, enc(s2, a2, t, m), atol=1e-5)
+    assert z.shape == (3, 4)
+
+
+def test_encoder_accepts_segments_of_any_length():
+    enc = HindsightEncoder(5, 2, CFG).eval()
+    for T in (1, 7, 40):
+        s, a, t, m = _inputs(T=T)
+        assert enc(s, a, t, m).shape == (3, 4)
+
+
+def test_encoder_is_bidirectional():
+    enc = HindsightEncoder(5, 2, CFG).eval()
+    s, a, t, m = _inputs()
+    s2 = s.clone()
+    s2[:, -1] += 1.0
+    assert not torch.allclose(enc(s, a, t, m), enc(s2, a, t, m))
+
+
+def test_policy_is_causal_and_ignores_the_current_action():
+    pol = ContextPolicy(5, 2, CFG, -torch.ones(2), torch.ones(2)).eval()
+    s, a, t, m = _inputs()
+    z = torch.randn(3, 4)
+    out = pol(s, a, z, t, m)
+    s2, a2 = s.clone(), a.clone()
+    s2[:, 4:] += 3.0
+    a2[:, 3:] += 3.0  # a_3 may only change predictions from step 4 on
+    out2 = pol(s2, a2, z, t, m)
+    assert torch.allclose(out[:, :4], out2[:, :4], atol=1e-5)
+    assert not torch.allclose(out[:, 4:], out2[:, 4:])
+
+
+def test_policy_actions_respect_the_bounds():
+    low, high = torch.tensor([-2.0, 0.0]), torch.tensor([2.0, 0.5])
+    pol = ContextPolicy(5, 2, CFG, low, high).eval()
+    s, a, t, m = _inputs()
+    out = pol(s * 100, a, torch.randn(3, 4) * 100, t, m)
+    assert (out >= low).all() and (out <= high).all()
+
+
+def test_policy_depends_on_the_context():
+    pol = ContextPolicy(5, 2, CFG, -torch.ones(2), torch.ones(2)).eval()
+    s, a, t, m = _inputs()
+    assert not torch.allclose(pol(s, a, torch.zeros(3, 4), t, m),
+                              pol(s, a, torch.ones(3, 4), t, m))
+
+
+def test_left_padded_rows_give_no_nan_in_causal_mode():
+    body = Transformer(16, 1, 1, 4, 0.0, "relu", causal=True)
+    x = torch.randn(2, 6, 16)
+    valid = torch.tensor([[False] * 5 + [True], [True] * 6])
+    assert torch.isfinite(body(x, valid)).all()

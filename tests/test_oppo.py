@@ -1,0 +1,129 @@
+"""The algorithm: losses, one training iteration, determinism, the OPPO-a ablation."""
+
+import numpy as np
+import pytest
+import torch
+
+from oppo_sb import OPPO, OPPOError
+from oppo_sb.oppo import him_loss, norm_loss, order_pairs, preference_loss
+from tests.conftest import TINY
+
+
+def test_triplet_loss_matches_its_definition():
+    z_star = torch.tensor([0.0, 0.0])
+    z_pos = torch.tensor([[1.0, 0.0], [3.0, 0.0]])
+    z_neg = torch.tensor([[2.0, 0.0], [0.0, 1.0]])
+    loss = preference_loss(z_star, z_pos, z_neg, torch.ones(2), margin=1.0)
+    assert loss.item() == pytest.approx(((1 - 2 + 1) + (3 - 1 + 1)) / 2)
+
+
+def test_all_tie_batch_is_zero_and_finite():
+    z = torch.randn(4, 3, requires_grad=True)
+    z_pos, z_neg, w = order_pairs(z, z.flip(0), torch.full((4,), 0.5))
+    loss = preference_loss(torch.zeros(3, requires_grad=True), z_pos, z_neg, w, 1.0)
+    loss.backward()
+    assert loss.item() == 0.0 and torch.isfinite(z.grad).all()
+
+
+def test_order_pairs_puts_the_preferred_segment_first():
+    z_i, z_j = torch.zeros(3, 2), torch.ones(3, 2)
+    z_pos, z_neg, w = order_pairs(z_i, z_j, torch.tensor([1.0, 0.0, 0.5]))
+    assert z_pos[:, 0].tolist() == [1.0, 0.0, z_pos[2, 0].item()]
+    assert z_neg[:, 0].tolist()[:2] == [0.0, 1.0]
+    assert w.tolist() == [1.0, 1.0, 0.0]
+
+
+def test_him_loss_ignores_padding():
+    pred = torch.zeros(1, 3, 2)
+    target = torch.tensor([[[100.0, 100.0], [1.0, 1.0], [1.0, 1.0]]])
+    mask = torch.tensor([[False, True, True]])
+    assert him_loss(pred, target, mask).item() == pytest.approx(1.0)
+
+
+def test_norm_loss_is_zero_on_the_unit_shell():
+    z = torch.nn.functional.normalize(torch.randn(5, 4), dim=-1)
+    assert norm_loss(z).item() == pytest.approx(0.0, abs=1e-6)
+    assert norm_loss(2 * z).item() == pytest.approx(1.0, abs=1e-5)
+
+
+def test_training_lowers_the_reconstruction_loss(model, dataset, prefs):
+    first = model.train_step(dataset, prefs)["him_loss"]
+    for _ in range(150):
+        last = model.train_step(dataset, prefs)["him_loss"]
+    assert last < 0.7 * first
+
+
+def test_same_seed_gives_identical_weights(env, dataset, prefs):
+    def run():
+        m = OPPO(env, config=TINY, seed=3, device="cpu")
+        m.learn(dataset, prefs, total_steps=15, log_interval=0)
+        return m
+    a, b = run(), run()
+    for (name, pa), pb in zip(a.policy.state_dict().items(), b.policy.state_dict().values(),
+                              strict=True):
+        assert torch.equal(pa, pb), name
+    assert torch.equal(a.z_star, b.z_star)
+    c = OPPO(env, config=TINY, seed=4, device="cpu")
+    assert not torch.equal(c.policy.head.weight, a.policy.head.weight)
+
+
+def test_training_never_reads_rewards(env, dataset, prefs):
+    import copy
+    poisoned = copy.copy(dataset)
+    poisoned.rewards = None
+    m = OPPO(env, config=TINY, seed=0, device="cpu")
+    m.learn(poisoned, prefs, total_steps=5, log_interval=0)
+
+
+def test_oppo_a_gives_the_encoder_no_preference_gradient(env, dataset, prefs):
+    def encoder_grad(alpha):
+        m = OPPO(env, config=TINY.replace(alpha=alpha, beta=0.0, dropout=0.0), seed=0,
+                 device="cpu")
+        m._rng = np.random.default_rng(0)
+        m.train_step(dataset, prefs)
+        return m
+    with_pm, without_pm = encoder_grad(0.5), encoder_grad(0.0)
+    # With alpha = 0 the encoder still learns through the HIM loss, and z* still moves.
+    start = OPPO(env, config=TINY, seed=0, device="cpu").z_star
+    assert not torch.equal(without_pm.z_star, start)
+    assert not torch.equal(with_pm.encoder.head.weight, without_pm.encoder.head.weight)
+
+
+def test_z_star_moves_towards_preferred_segments(env, dataset, prefs):
+    m = OPPO(env, config=TINY, seed=0, device="cpu")
+    m.learn(dataset, prefs, total_steps=200, log_interval=0)
+    data_prefs = prefs.subset(prefs["y"] != 0.5)
+    seg_i, seg_j = m._pair_segments(dataset, data_prefs, np.arange(len(data_prefs)))
+    z_i, z_j = m._encode_batch(seg_i), m._encode_batch(seg_j)
+    z_pos, z_neg, _ = order_pairs(z_i, z_j, torch.as_tensor(data_prefs["y"]).float())
+    nearer = ((z_pos - m.z_star).norm(dim=-1) < (z_neg - m.z_star).norm(dim=-1)).float().mean()
+    assert nearer > 0.8
+
+
+def test_warmup_is_linear(model, dataset, prefs):
+    rates = []
+    for _ in range(12):
+        rates.append(model.train_step(dataset, prefs)["learning_rate"])
+        model.num_timesteps += 1
+    assert rates[0] == pytest.approx(TINY.learning_rate / 10)
+    assert rates[4] == pytest.approx(TINY.learning_rate / 2)
+    assert rates[-1] == pytest.approx(TINY.learning_rate)
+
+
+def test_dataset_with_other_spaces_is_rejected(dataset, prefs):
+    import gymnasium as gym
+    m = OPPO(gym.spaces.Box(-1, 1, (3,)), gym.spaces.Box(-1, 1, (2,)), config=TINY)
+    with pytest.raises(OPPOError, match="observations of size 2"):
+        m.learn(dataset, prefs, total_steps=1)
+
+
+def test_episodes_longer_than_max_timestep_are_rejected(env, dataset, prefs):
+    m = OPPO(env, config=TINY.replace(max_timestep=10), seed=0)
+    with pytest.raises(OPPOError, match="max_timestep"):
+        m.learn(dataset, prefs, total_steps=1)
+
+
+def test_unbounded_action_space_is_rejected():
+    import gymnasium as gym
+    with pytest.raises(OPPOError, match="bounded action space"):
+        OPPO(gym.spaces.Box(-1, 1, (3,)), gym.spaces.Box(-np.inf, np.inf, (2,)))

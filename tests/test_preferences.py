@@ -1,0 +1,116 @@
+import json
+
+import numpy as np
+import pytest
+
+from oppo_sb import OPPOError, PreferenceSet, scripted_preferences
+
+
+def test_round_trips_through_a_folder_and_a_zip(prefs, dataset, tmp_path):
+    for target in (tmp_path / "prefs", tmp_path / "prefs.zip"):
+        prefs.save(target)
+        loaded = PreferenceSet.load(target)
+        assert loaded.metadata == prefs.metadata
+        for column, values in prefs.pairs.items():
+            assert np.array_equal(loaded[column], values)
+        loaded.validate(dataset)
+
+
+def test_metadata_follows_the_format(prefs, dataset, tmp_path):
+    prefs.save(tmp_path / "p")
+    meta = json.loads((tmp_path / "p" / "metadata.json").read_text())
+    assert meta["format"] == "oppo-prefs" and meta["version"] == 1
+    assert meta["dataset_total_episodes"] == dataset.num_episodes
+    assert meta["dataset_total_steps"] == dataset.num_steps
+    assert meta["source"] == "scripted" and meta["teacher"]["num_queries"] == 60
+    header = (tmp_path / "p" / "pairs.csv").read_text().splitlines()[0]
+    assert header.startswith("episode_id_i,start_i,episode_id_j,start_j,length,y")
+
+
+def test_reads_npz_pairs_without_pickle(prefs, dataset, tmp_path):
+    prefs.save(tmp_path / "p")
+    (tmp_path / "p" / "pairs.csv").unlink()
+    np.savez(tmp_path / "p" / "pairs.npz", **{k: v for k, v in prefs.pairs.items()})
+    assert np.array_equal(PreferenceSet.load(tmp_path / "p")["y"], prefs["y"])
+
+
+def test_scripted_labels_follow_true_returns(dataset):
+    p = scripted_preferences(dataset, num_queries=200, segment_len=5, seed=1)
+    def seg_return(side, k):
+        pos = dataset.position(p[f"episode_id_{side}"][k])
+        start = dataset.offsets[pos] + p[f"start_{side}"][k]
+        return dataset.rewards[start:start + 5].sum()
+    for k in range(200):
+        assert p["y"][k] == float(seg_return("j", k) > seg_return("i", k))
+
+
+def test_mistakes_and_ties(dataset):
+    clean = scripted_preferences(dataset, num_queries=400, segment_len=5, seed=2)
+    noisy = scripted_preferences(dataset, num_queries=400, segment_len=5, seed=2,
+                                 mistake_rate=0.25)
+    flipped = (clean["y"] != noisy["y"]).mean()
+    assert 0.15 < flipped < 0.35
+    ties = scripted_preferences(dataset, num_queries=400, segment_len=5, seed=2,
+                                tie_threshold=1e9)
+    assert (ties["y"] == 0.5).all()
+
+
+def test_validate_names_the_first_bad_row(prefs, dataset):
+    bad = prefs.subset(np.arange(len(prefs)))
+    bad.pairs["start_j"][7] = 10_000
+    with pytest.raises(OPPOError, match="row 7: start_j \\+ length exceeds"):
+        bad.validate(dataset)
+    bad = prefs.subset(np.arange(len(prefs)))
+    bad.pairs["episode_id_i"][3] = 999
+    with pytest.raises(OPPOError, match="row 3: episode_id_i=999 is not in the dataset"):
+        bad.validate(dataset)
+
+
+def test_labels_out_of_range_are_rejected(prefs):
+    pairs = {k: v.copy() for k, v in prefs.pairs.items()}
+    pairs["y"][5] = 1.5
+    with pytest.raises(OPPOError, match="row 5: y must be in"):
+        PreferenceSet(pairs, prefs.metadata)
+
+
+def test_a_set_for_another_dataset_is_rejected(prefs, dataset):
+    other = PreferenceSet(dict(prefs.pairs), {**prefs.metadata, "dataset_id": "x/y-v0"})
+    with pytest.raises(OPPOError, match="made for dataset 'x/y-v0'"):
+        other.validate(dataset)
+    other = PreferenceSet(dict(prefs.pairs), {**prefs.metadata, "dataset_total_steps": 1})
+    with pytest.raises(OPPOError, match="total_steps"):
+        other.validate(dataset)
+
+
+def test_empty_set_is_rejected(prefs, dataset):
+    with pytest.raises(OPPOError, match="empty"):
+        prefs.subset(np.zeros(len(prefs), bool)).validate(dataset)
+
+
+def test_malformed_csv_names_the_row(prefs, tmp_path):
+    prefs.save(tmp_path / "p")
+    lines = (tmp_path / "p" / "pairs.csv").read_text().splitlines()
+    lines[3] = lines[3].replace(lines[3].split(",")[0], "abc", 1)
+    (tmp_path / "p" / "pairs.csv").write_text("\n".join(lines))
+    with pytest.raises(OPPOError, match="row 2: episode_id_i='abc' is not an integer"):
+        PreferenceSet.load(tmp_path / "p")
+
+
+def test_unknown_format_version_is_rejected(prefs, tmp_path):
+    prefs.save(tmp_path / "p")
+    meta = json.loads((tmp_path / "p" / "metadata.json").read_text())
+    (tmp_path / "p" / "metadata.json").write_text(json.dumps({**meta, "version": 9}))
+    with pytest.raises(OPPOError, match="version 9"):
+        PreferenceSet.load(tmp_path / "p")
+
+
+def test_save_leaves_no_partial_folder(prefs, tmp_path, monkeypatch):
+    import oppo_sb.preferences as module
+
+    def boom(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(module.os, "replace", boom)
+    with pytest.raises(OSError):
+        prefs.save(tmp_path / "p")
+    assert not (tmp_path / "p").exists()

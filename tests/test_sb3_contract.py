@@ -1,0 +1,154 @@
+"""The stable-baselines3 model contract: predict, evaluate_policy, callbacks, logger."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from oppo_sb import OPPO, OPPOError
+from tests.conftest import TINY
+
+
+def _vec_env(n):
+    return DummyVecEnv([lambda: Monitor(gym.make("oppo_sb/PointGoal-v0"))] * n)
+
+
+def test_predict_single_and_batch(trained):
+    action, state = trained.predict(np.zeros(2, np.float32))
+    assert action.shape == (2,) and state[0].shape == (1, TINY.context_len, 2)
+    actions, state = trained.predict(np.zeros((4, 2), np.float32))
+    assert actions.shape == (4, 2) and state[3].tolist() == [1, 1, 1, 1]
+    assert trained.action_space.contains(action.astype(np.float32))
+
+
+def test_state_carries_history_and_episode_start_clears_it(trained):
+    rng = np.random.default_rng(0)
+    obs = [rng.uniform(-1, 1, (2, 2)).astype(np.float32) for _ in range(6)]
+    state = None
+    for o in obs[:5]:
+        _, state = trained.predict(o, state=state)
+    with_history, _ = trained.predict(obs[5], state=state)
+    fresh, _ = trained.predict(obs[5][:1])
+    restarted, new_state = trained.predict(obs[5], state=state,
+                                           episode_start=np.array([True, False]))
+    assert np.allclose(restarted[0], fresh[0], atol=1e-6)
+    assert np.allclose(restarted[1], with_history[1], atol=1e-6)
+    assert not np.allclose(with_history[0], fresh[0])
+    assert new_state[3].tolist() == [1, 6]
+    assert state[3].tolist() == [5, 5]  # the caller's state is not modified
+
+
+def test_evaluate_policy_matches_a_hand_written_loop(trained):
+    venv = _vec_env(4)
+    venv.seed(123)
+    returns, _ = evaluate_policy(trained, venv, n_eval_episodes=8, return_episode_rewards=True)
+    expected = []
+    for i in range(4):
+        env = gym.make("oppo_sb/PointGoal-v0")
+        for episode in range(2):
+            obs, _ = env.reset(seed=123 + i) if episode == 0 else env.reset()
+            state, total, done = None, 0.0, False
+            while not done:
+                action, state = trained.predict(obs, state=state)
+                obs, reward, terminated, truncated, _ = env.step(action)
+                total += reward
+                done = terminated or truncated
+            expected.append((i, episode, total))
+    by_round = [r for _, _, r in sorted(expected, key=lambda e: (e[1], e[0]))]
+    assert np.allclose(returns, by_round, rtol=1e-4)
+
+
+def test_eval_and_checkpoint_callbacks_work_unmodified(model, dataset, prefs, tmp_path):
+    eval_cb = EvalCallback(_vec_env(1), eval_freq=10, n_eval_episodes=2,
+                           best_model_save_path=str(tmp_path / "best"),
+                           log_path=str(tmp_path / "eval"), verbose=0)
+    ckpt = CheckpointCallback(save_freq=10, save_path=str(tmp_path / "ckpt"))
+    model.learn(dataset, prefs, total_steps=20, callback=[eval_cb, ckpt], log_interval=0)
+    assert (tmp_path / "best" / "best_model.zip").exists()
+    evaluations = np.load(tmp_path / "eval" / "evaluations.npz")
+    assert evaluations["timesteps"].tolist() == [10, 20]
+    assert OPPO.load(tmp_path / "ckpt" / "rl_model_10_steps.zip").num_timesteps == 10
+    assert OPPO.load(tmp_path / "ckpt" / "rl_model_20_steps.zip").num_timesteps == 20
+
+
+def test_a_callback_returning_false_stops_training(model, dataset, prefs):
+    class StopAt(BaseCallback):
+        def _on_step(self):
+            return self.n_calls < 5
+
+    model.learn(dataset, prefs, total_steps=50, callback=StopAt(), log_interval=0)
+    assert model.num_timesteps == 5
+
+
+def test_logger_records_losses_accuracy_and_learning_rates(model, dataset, prefs, tmp_path):
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(dataset, prefs, total_steps=10, log_interval=5)
+    header = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
+    for key in ("train/him_loss", "train/pm_loss", "train/norm_loss", "train/z_star_loss",
+                "train/learning_rate", "train/z_star_learning_rate", "train/pref_accuracy",
+                "eval/pref_accuracy_heldout", "time/iterations_per_second"):
+        assert key in header
+    assert len((tmp_path / "progress.csv").read_text().splitlines()) == 3
+
+
+def test_tensorboard_log(env, dataset, prefs, tmp_path):
+    m = OPPO(env, config=TINY, seed=0, tensorboard_log=str(tmp_path))
+    m.learn(dataset, prefs, total_steps=4, log_interval=2)
+    assert list(tmp_path.glob("OPPO_1/events.out.tfevents.*"))
+
+
+def test_progress_bar_counts_gradient_steps(model, dataset, prefs, capsys):
+    model.learn(dataset, prefs, total_steps=7, log_interval=0, progress_bar=True)
+    assert "7/7" in capsys.readouterr().out
+
+
+def test_get_env_recovers_the_datasets_env(dataset, prefs):
+    m = OPPO(gym.spaces.Box(-2, 2, (2,)), gym.spaces.Box(-1, 1, (2,)), config=TINY)
+    assert m.get_env() is None
+    m.learn(dataset, prefs, total_steps=1, log_interval=0)
+    assert m.get_env().num_envs == 1 and m.get_vec_normalize_env() is None
+
+
+def test_continue_with_reset_num_timesteps_false(model, dataset, prefs):
+    model.learn(dataset, prefs, total_steps=5, log_interval=0)
+    model.learn(dataset, prefs, total_steps=5, log_interval=0, reset_num_timesteps=False)
+    assert model.num_timesteps == 10
+
+
+def test_any_context_can_replace_z_star(trained):
+    obs = np.zeros((3, 2), np.float32)
+    base, _ = trained.predict(obs)
+    z = np.ones(TINY.z_dim, np.float32)
+    with trained.using_context(z):
+        other, _ = trained.predict(obs)
+    again, _ = trained.predict(obs, context=z)
+    assert np.allclose(other, again) and not np.allclose(base, other)
+    assert np.allclose(trained.predict(obs)[0], base)
+    assert np.allclose(trained.context, trained.z_star.detach().numpy())
+
+
+def test_encode_returns_one_context_per_segment(trained, dataset):
+    batch = dataset.gather(np.arange(4), np.zeros(4, int), np.full(4, 15))
+    z = trained.encode(batch)
+    assert z.shape == (4, TINY.z_dim) and np.isfinite(z).all()
+
+
+@pytest.mark.parametrize("obs", [np.zeros(3), np.zeros((2, 3)), np.zeros((1, 1, 2))])
+def test_wrong_observation_shape_is_rejected(trained, obs):
+    with pytest.raises(OPPOError, match="observation has shape"):
+        trained.predict(obs)
+
+
+def test_nan_observation_is_rejected(trained):
+    with pytest.raises(OPPOError, match="NaN"):
+        trained.predict(np.array([np.nan, 0.0]))
+
+
+def test_state_for_another_batch_size_is_rejected(trained):
+    _, state = trained.predict(np.zeros((2, 2)))
+    with pytest.raises(OPPOError, match="state holds 2 envs"):
+        trained.predict(np.zeros((3, 2)), state=state)
