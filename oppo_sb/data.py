@@ -173,6 +173,29 @@ class TrajectoryDataset:
         actions[~mask] = 0.0
         return Batch(states, actions, np.where(mask, steps, 0), mask)
 
+    def extreme_segments(self, length: int) -> tuple[Batch, Batch]:
+        """The highest- and lowest-return segments of ``length`` steps (the paper's z_high /
+        z_low experiment embeds these)."""
+        if self.rewards is None:
+            raise OPPOError("finding the best and worst segments needs a dataset with rewards")
+        best: tuple[float, int, int] | None = None
+        worst: tuple[float, int, int] | None = None
+        cumulative = np.concatenate([[0.0], np.cumsum(self.rewards, dtype=np.float64)])
+        for pos in np.nonzero(self.lengths >= length)[0]:
+            lo = self.offsets[pos]
+            sums = cumulative[lo + length:self.offsets[pos + 1] + 1] - cumulative[lo:self.offsets[
+                pos + 1] - length + 1]
+            hi_k, lo_k = int(sums.argmax()), int(sums.argmin())
+            if best is None or sums[hi_k] > best[0]:
+                best = (float(sums[hi_k]), int(pos), hi_k)
+            if worst is None or sums[lo_k] < worst[0]:
+                worst = (float(sums[lo_k]), int(pos), lo_k)
+        if best is None or worst is None:
+            raise OPPOError(f"no episode has {length} steps; choose a shorter segment")
+        return tuple(  # type: ignore[return-value]
+            self.gather(np.array([p]), np.array([k]), np.array([length])) for _, p, k in
+            (best, worst))
+
     def sample_windows(self, rng: np.random.Generator, batch_size: int, context_len: int) -> Batch:
         """Windows of up to K steps ending at a uniformly drawn step (so episodes are drawn in
         proportion to their length); windows near an episode's start are left-padded."""

@@ -1,0 +1,132 @@
+"""Model files: zip + JSON + safetensors, atomic, pickle-free, resumable."""
+
+import json
+import pickle
+import zipfile
+
+import numpy as np
+import pytest
+import torch
+
+from oppo_sb import OPPO, OPPOError
+from tests.conftest import TINY
+
+
+def _rollout(model, steps=8):
+    rng = np.random.default_rng(5)
+    state, actions = None, []
+    for _ in range(steps):
+        action, state = model.predict(rng.uniform(-1, 1, (3, 2)).astype(np.float32), state)
+        actions.append(action)
+    return np.stack(actions)
+
+
+def test_round_trip_gives_bit_identical_predictions(trained, tmp_path):
+    path = trained.save(tmp_path / "model")
+    assert path.name == "model.zip"
+    loaded = OPPO.load(tmp_path / "model")
+    assert np.array_equal(_rollout(trained), _rollout(loaded))
+    assert loaded.config == trained.config and loaded.num_timesteps == trained.num_timesteps
+    assert np.array_equal(loaded.state_mean, trained.state_mean)
+
+
+def test_file_layout_is_json_and_safetensors(trained, tmp_path):
+    path = trained.save(tmp_path / "m.zip")
+    with zipfile.ZipFile(path) as zf:
+        assert sorted(zf.namelist()) == ["data", "optimizer.safetensors", "weights.safetensors"]
+        data = json.loads(zf.read("data"))
+    assert data["format_version"] == 1 and data["config"]["z_dim"] == TINY.z_dim
+    assert data["observation_space"]["shape"] == [2] and len(data["state_mean"]) == 2
+
+
+def test_load_never_unpickles(trained, tmp_path, monkeypatch):
+    path = trained.save(tmp_path / "m.zip")
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("pickle used")
+
+    monkeypatch.setattr(pickle, "loads", forbidden)
+    monkeypatch.setattr(pickle, "load", forbidden)
+    monkeypatch.setattr(pickle, "Unpickler", forbidden)
+    OPPO.load(path)
+
+
+def test_resumed_run_equals_an_uninterrupted_one(env, dataset, prefs, tmp_path):
+    straight = OPPO(env, config=TINY, seed=1).learn(dataset, prefs, 20, log_interval=0)
+    first = OPPO(env, config=TINY, seed=1).learn(dataset, prefs, 10, log_interval=0)
+    first.save(tmp_path / "half.zip")
+    resumed = OPPO.load(tmp_path / "half.zip")
+    resumed.learn(dataset, prefs, 10, log_interval=0, reset_num_timesteps=False)
+    assert resumed.num_timesteps == 20
+    for a, b in zip(straight.policy.parameters(), resumed.policy.parameters(), strict=True):
+        assert torch.equal(a, b)
+    assert torch.equal(straight.z_star, resumed.z_star)
+
+
+def test_a_failed_save_leaves_no_file(trained, tmp_path, monkeypatch):
+    import oppo_sb.save_util as module
+
+    def boom(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(module.os, "replace", boom)
+    with pytest.raises(OSError):
+        trained.save(tmp_path / "m.zip")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_save_over_an_existing_file_replaces_it(trained, tmp_path):
+    path = tmp_path / "m.zip"
+    path.write_bytes(b"old")
+    trained.save(path)
+    assert OPPO.load(path).num_timesteps == trained.num_timesteps
+
+
+def test_truncated_file_is_rejected(trained, tmp_path):
+    path = trained.save(tmp_path / "m.zip")
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(OPPOError, match="corrupt or truncated"):
+        OPPO.load(path)
+
+
+def test_tampered_weights_are_rejected(trained, tmp_path):
+    path = trained.save(tmp_path / "m.zip")
+    with zipfile.ZipFile(path) as zf:
+        entries = {n: zf.read(n) for n in zf.namelist()}
+    blob = bytearray(entries["weights.safetensors"])
+    blob[10:20] = b"\xff" * 10
+    entries["weights.safetensors"] = bytes(blob)
+    with zipfile.ZipFile(path, "w") as zf:
+        for name, data in entries.items():
+            zf.writestr(name, data)
+    with pytest.raises(OPPOError, match="corrupt weights"):
+        OPPO.load(path)
+
+
+def test_flipped_bytes_fail_the_crc(trained, tmp_path):
+    path = trained.save(tmp_path / "m.zip")
+    raw = bytearray(path.read_bytes())
+    raw[200] ^= 0xFF
+    path.write_bytes(bytes(raw))
+    with pytest.raises(OPPOError, match="corrupt"):
+        OPPO.load(path)
+
+
+def test_unknown_format_version_is_rejected(trained, tmp_path):
+    path = trained.save(tmp_path / "m.zip")
+    with zipfile.ZipFile(path) as zf:
+        entries = {n: zf.read(n) for n in zf.namelist()}
+    entries["data"] = json.dumps({**json.loads(entries["data"]), "format_version": 99}).encode()
+    with zipfile.ZipFile(path, "w") as zf:
+        for name, data in entries.items():
+            zf.writestr(name, data)
+    with pytest.raises(OPPOError, match="format version 99"):
+        OPPO.load(path)
+
+
+def test_not_a_model_file(tmp_path):
+    (tmp_path / "x.zip").write_text("hello")
+    with pytest.raises(OPPOError, match="corrupt or truncated"):
+        OPPO.load(tmp_path / "x.zip")
+    with pytest.raises(OPPOError, match="does not exist"):
+        OPPO.load(tmp_path / "missing.zip")
