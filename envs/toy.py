@@ -24,7 +24,7 @@ SKILLS = ("good", "bad", "random")
 class PointGoalEnv(gym.Env[np.ndarray, np.ndarray]):
     """2-D point mass: observation (x, y), action (dx, dy) in [-1, 1]^2."""
 
-    metadata: dict[str, Any] = {"render_modes": []}
+    metadata = {"render_modes": []}  # noqa: RUF012  (gymnasium declares it so)
 
     def __init__(self, max_episode_steps: int = HORIZON) -> None:
         self.observation_space = gym.spaces.Box(-2.0, 2.0, (2,), np.float32)
@@ -84,9 +84,9 @@ def behaviour_episodes(n_episodes: int = 150, seed: int = 0) -> dict[str, list[n
 def toy_dataset(n_episodes: int = 150, seed: int = 0) -> TrajectoryDataset:
     """The PointGoal behaviour episodes as an in-memory dataset (observations aligned)."""
     episodes = behaviour_episodes(n_episodes, seed)
-    env = PointGoalEnv()
+    space = PointGoalEnv()
     return TrajectoryDataset([o[:-1] for o in episodes["observations"]], episodes["actions"],
                              episodes["rewards"], dataset_id="oppo-sb/pointgoal/mixed-v0",
-                             observation_space=env.observation_space,
-                             action_space=env.action_space,
+                             observation_space=space.observation_space,
+                             action_space=space.action_space,
                              env_spec=gym.spec("oppo_sb/PointGoal-v0"))

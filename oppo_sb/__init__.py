@@ -2,12 +2,12 @@
 
 __version__ = "0.1.0"
 
-from oppo_sb.config import OPPOConfig  # noqa: E402
-from oppo_sb.data import Batch, TrajectoryDataset  # noqa: E402
-from oppo_sb.errors import OPPOError  # noqa: E402
-from oppo_sb.history import ContextBuffer  # noqa: E402
-from oppo_sb.oppo import OPPO  # noqa: E402
-from oppo_sb.preferences import PreferenceSet, scripted_preferences  # noqa: E402
+from oppo_sb.config import OPPOConfig
+from oppo_sb.data import Batch, TrajectoryDataset
+from oppo_sb.errors import OPPOError
+from oppo_sb.history import ContextBuffer
+from oppo_sb.oppo import OPPO
+from oppo_sb.preferences import PreferenceSet, scripted_preferences
 
 __all__ = ["OPPO", "Batch", "ContextBuffer", "OPPOConfig", "OPPOError", "PreferenceSet",
            "TrajectoryDataset", "__version__", "scripted_preferences"]

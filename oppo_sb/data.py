@@ -43,8 +43,8 @@ class TrajectoryDataset:
     def __init__(self, observations: Sequence[np.ndarray], actions: Sequence[np.ndarray],
                  rewards: Sequence[np.ndarray] | None = None,
                  episode_ids: Sequence[int] | None = None, dataset_id: str | None = None,
-                 observation_space: gym.spaces.Box | None = None,
-                 action_space: gym.spaces.Box | None = None,
+                 observation_space: gym.spaces.Space[Any] | None = None,
+                 action_space: gym.spaces.Space[Any] | None = None,
                  env_spec: Any = None) -> None:
         if len(observations) == 0:
             raise OPPOError("the dataset has no episodes; give at least one episode")
@@ -91,8 +91,9 @@ class TrajectoryDataset:
             if values is not None and not np.isfinite(values).all():
                 bad = int(np.nonzero(~np.isfinite(values.reshape(len(values), -1)).all(1))[0][0])
                 episode = int(np.searchsorted(self.offsets, bad, side="right") - 1)
+                step = bad - self.offsets[episode]
                 raise OPPOError(f"{name} contain NaN or inf (episode id "
-                                f"{self.episode_ids[episode]}, step {bad - self.offsets[episode]}); "
+                                f"{self.episode_ids[episode]}, step {step}); "
                                 "clean or drop that episode")
         obs_dim, act_dim = self.observations.shape[1], self.actions.shape[1]
         self.observation_space = observation_space or gym.spaces.Box(

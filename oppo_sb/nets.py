@@ -22,7 +22,8 @@ class SelfAttention(nn.Module):
         self.dropout = dropout
         self.resid_dropout = nn.Dropout(dropout)
 
-    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None, causal: bool) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None,
+                causal: bool) -> torch.Tensor:
         B, T, D = x.shape
         q, k, v = self.qkv(x).view(B, T, 3, self.n_head, D // self.n_head).permute(2, 0, 3, 1, 4)
         y = F.scaled_dot_product_attention(
@@ -48,7 +49,8 @@ class Block(nn.Module):
             nn.Dropout(dropout),
         )
 
-    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None, causal: bool) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None,
+                causal: bool) -> torch.Tensor:
         x = x + self.attn(self.ln1(x), attn_mask, causal)
         return x + self.mlp(self.ln2(x))
 
@@ -133,6 +135,8 @@ class ContextPolicy(nn.Module):
         self.body = Transformer(cfg.embed_dim, cfg.n_layer, cfg.policy_heads, cfg.ffn_mult,
                                 cfg.dropout, cfg.activation, causal=True)
         self.head = nn.Linear(cfg.embed_dim, act_dim)
+        self.action_scale: torch.Tensor
+        self.action_bias: torch.Tensor
         self.register_buffer("action_scale", (action_high - action_low) / 2)
         self.register_buffer("action_bias", (action_high + action_low) / 2)
 

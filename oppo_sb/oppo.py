@@ -15,6 +15,7 @@ from __future__ import annotations
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +39,16 @@ from oppo_sb.save_util import box_from_json, box_to_json, model_path, read_model
 
 HISTORY_KEYS = ("observation", "action", "timestep", "mask")
 """Keys of the observation dict that ``oppo_sb.envs.HistoryWrapper`` produces."""
+
+
+@dataclass
+class TensorBatch:
+    """A :class:`Batch` on the model's device with normalised states."""
+
+    states: torch.Tensor
+    actions: torch.Tensor
+    timesteps: torch.Tensor
+    mask: torch.Tensor
 
 
 # ------------------------------------------------------------------------------------ losses
@@ -113,7 +124,7 @@ class OPPO:
         self.action_space = action_space
         self.config = (config or OPPOConfig()).replace(**overrides) if overrides \
             else (config or OPPOConfig())
-        self.seed = int(np.random.SeedSequence().entropy % 2**31) if seed is None else int(seed)
+        self.seed = int(np.random.default_rng().integers(2**31)) if seed is None else int(seed)
         self.device = torch.device(
             ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device)
         self.verbose = verbose
@@ -199,7 +210,7 @@ class OPPO:
             self._logger = configure_logger(self.verbose, self.tensorboard_log, tb_log_name,
                                             reset_num_timesteps)
         callback = _as_callback(callback)
-        callback.init_callback(self)  # type: ignore[arg-type]
+        callback.init_callback(self)
         total = self.num_timesteps + total_steps if not reset_num_timesteps else total_steps
         callback.on_training_start(locals(), globals())
         with torch.random.fork_rng(devices=[]), _progress(progress_bar, total_steps) as bar:
@@ -303,14 +314,14 @@ class OPPO:
                 "z_star_learning_rate": self.z_optimizer.param_groups[0]["lr"],
                 "pref_accuracy": accuracy}
 
-    def _encode_together(self, window: Batch, seg_i: Batch, seg_j: Batch
+    def _encode_together(self, window: TensorBatch, seg_i: TensorBatch, seg_j: TensorBatch
                          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Embeddings of the HIM windows and both sides of the pairs; one encoder call when
         their widths agree."""
         parts = (window, seg_i, seg_j)
         if len({p.states.shape[1] for p in parts}) == 1:
-            joined = Batch(*(torch.cat([getattr(p, f) for p in parts]) for f in
-                             ("states", "actions", "timesteps", "mask")))
+            joined = TensorBatch(*(torch.cat([getattr(p, f.name) for p in parts])
+                                   for f in fields(TensorBatch)))
             z_all = self.encoder(joined.states, joined.actions, joined.timesteps, joined.mask)
             sizes = [p.states.shape[0] for p in parts]
             z, z_i, z_j = torch.split(z_all, sizes)
@@ -319,7 +330,7 @@ class OPPO:
         return z, z_i, z_j
 
     def _pair_segments(self, data: TrajectoryDataset, prefs: PreferenceSet,
-                       rows: np.ndarray) -> tuple[Batch, Batch]:
+                       rows: np.ndarray) -> tuple[TensorBatch, TensorBatch]:
         width = int(prefs["length"].max())
         lengths = prefs["length"][rows]
         return tuple(  # type: ignore[return-value]
@@ -342,19 +353,19 @@ class OPPO:
         self.logger.dump(self.num_timesteps)
 
     # ------------------------------------------------------------------------------ contexts
-    def _to_torch(self, batch: Batch) -> Batch:
+    def _to_torch(self, batch: Batch) -> TensorBatch:
         """Normalise states and move a numpy batch to the model's device."""
         states = (batch.states - self.state_mean) / self.state_std
         states[~batch.mask] = 0.0
         dev = self.device
         timesteps = np.minimum(batch.timesteps, self.config.max_timestep - 1)
-        return Batch(torch.as_tensor(states, dtype=torch.float32, device=dev),
+        return TensorBatch(torch.as_tensor(states, dtype=torch.float32, device=dev),
                      torch.as_tensor(batch.actions, dtype=torch.float32, device=dev),
                      torch.as_tensor(timesteps, dtype=torch.long, device=dev),
                      torch.as_tensor(batch.mask, dtype=torch.bool, device=dev))
 
     @torch.no_grad()
-    def _encode_batch(self, batch: Batch, chunk: int = 256) -> torch.Tensor:
+    def _encode_batch(self, batch: TensorBatch, chunk: int = 256) -> torch.Tensor:
         self.encoder.eval()
         parts = [self.encoder(batch.states[k:k + chunk], batch.actions[k:k + chunk],
                               batch.timesteps[k:k + chunk], batch.mask[k:k + chunk])
@@ -602,8 +613,14 @@ def _progress(enabled: bool, total: int) -> Iterator[Any]:
     if not enabled:
         yield lambda metrics: None
         return
-    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
-                               TimeElapsedColumn, TimeRemainingColumn)
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     columns = (TextColumn("[bold]OPPO"), BarColumn(), MofNCompleteColumn(),
                TextColumn("{task.fields[rate]:.1f} it/s"), TextColumn("{task.fields[info]}"),
