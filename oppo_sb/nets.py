@@ -13,6 +13,29 @@ from torch import nn
 from oppo_sb.config import OPPOConfig
 
 
+def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
+    """Inverted dropout drawing 16 random bits per element (``F.dropout`` draws a float per
+    element and costs about a fifth of a CPU training step). Drop rate p, to within 2^-16."""
+    if not training or p == 0.0:
+        return x
+    threshold = round(p * 65536) - 32768
+    n = x.numel()
+    # random_() fills int64 with values in [0, 2^63): the low three 16-bit lanes are uniform.
+    bits = torch.empty((n + 2) // 3, dtype=torch.int64, device=x.device).random_()
+    lanes = bits.view(torch.int16).view(-1, 4)[:, :3].reshape(-1)[:n]
+    keep = lanes.view(x.shape) >= threshold
+    return x * keep.to(x.dtype).mul_(65536 / (32768 - threshold))
+
+
+class Dropout(nn.Module):
+    def __init__(self, p: float) -> None:
+        super().__init__()
+        self.p = p
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return dropout(x, self.p, self.training)
+
+
 class SelfAttention(nn.Module):
     def __init__(self, dim: int, n_head: int, dropout: float) -> None:
         super().__init__()
@@ -20,17 +43,36 @@ class SelfAttention(nn.Module):
         self.qkv = nn.Linear(dim, 3 * dim)
         self.proj = nn.Linear(dim, dim)
         self.dropout = dropout
-        self.resid_dropout = nn.Dropout(dropout)
+        self.resid_dropout = Dropout(dropout)
 
-    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None,
-                causal: bool) -> torch.Tensor:
-        B, T, D = x.shape
-        q, k, v = self.qkv(x).view(B, T, 3, self.n_head, D // self.n_head).permute(2, 0, 3, 1, 4)
-        y = F.scaled_dot_product_attention(
-            q, k, v, attn_mask=attn_mask, is_causal=causal and attn_mask is None,
-            dropout_p=self.dropout if self.training else 0.0,
-        )
-        return self.resid_dropout(self.proj(y.transpose(1, 2).reshape(B, T, D)))
+    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None, causal: bool,
+                query: int | None = None) -> torch.Tensor:
+        """x (B,N,D); attn_mask (B,1,N,N) bool or None; ``query`` keeps one query row."""
+        B, N, D = x.shape
+        q, k, v = self.qkv(x).view(B, N, 3, self.n_head, D // self.n_head).permute(2, 0, 3, 1, 4)
+        if query is not None:
+            q = q[:, :, query:query + 1]
+            if attn_mask is None and causal:
+                attn_mask = (torch.arange(N, device=x.device) <= query).unsqueeze(0)
+            elif attn_mask is not None:
+                attn_mask = attn_mask[:, :, query:query + 1]
+            causal = False
+        if self.training and self.dropout > 0:
+            y = self._attend_with_dropout(q, k, v, attn_mask, causal)
+        else:
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask,
+                                               is_causal=causal and attn_mask is None)
+        return self.resid_dropout(self.proj(y.transpose(1, 2).reshape(B, -1, D)))
+
+    def _attend_with_dropout(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
+                             attn_mask: torch.Tensor | None, causal: bool) -> torch.Tensor:
+        scores = (q @ k.transpose(-2, -1)) * (q.shape[-1] ** -0.5)
+        if attn_mask is None and causal:
+            n = scores.shape[-1]
+            attn_mask = torch.ones(n, n, dtype=torch.bool, device=q.device).tril()
+        if attn_mask is not None:
+            scores = scores.masked_fill(~attn_mask, float("-inf"))
+        return dropout(scores.softmax(-1), self.dropout, True) @ v
 
 
 class Block(nn.Module):
@@ -46,12 +88,13 @@ class Block(nn.Module):
             nn.Linear(dim, ffn_mult * dim),
             nn.ReLU() if activation == "relu" else nn.GELU(),
             nn.Linear(ffn_mult * dim, dim),
-            nn.Dropout(dropout),
+            Dropout(dropout),
         )
 
-    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None,
-                causal: bool) -> torch.Tensor:
-        x = x + self.attn(self.ln1(x), attn_mask, causal)
+    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None, causal: bool,
+                query: int | None = None) -> torch.Tensor:
+        h = self.attn(self.ln1(x), attn_mask, causal, query)
+        x = (x if query is None else x[:, query:query + 1]) + h
         return x + self.mlp(self.ln2(x))
 
 
@@ -66,8 +109,10 @@ class Transformer(nn.Module):
             Block(dim, n_head, ffn_mult, dropout, activation) for _ in range(n_layer))
         self.ln_f = nn.LayerNorm(dim)
 
-    def forward(self, x: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
-        """x: (B, N, D) tokens; valid: (B, N) bool or None when nothing is padded."""
+    def forward(self, x: torch.Tensor, valid: torch.Tensor | None = None,
+                query: int | None = None) -> torch.Tensor:
+        """x: (B, N, D) tokens; valid: (B, N) bool or None when nothing is padded.
+        With ``query`` the last block computes that one position only: (B, 1, D)."""
         attn_mask = None
         if valid is not None and not bool(valid.all()):
             n = x.shape[1]
@@ -78,8 +123,9 @@ class Transformer(nn.Module):
             if self.causal:
                 allowed = allowed & torch.ones(n, n, dtype=torch.bool, device=x.device).tril()
             attn_mask = allowed
-        for block in self.blocks:
-            x = block(x, attn_mask, self.causal)
+        last = len(self.blocks) - 1
+        for depth, block in enumerate(self.blocks):
+            x = block(x, attn_mask, self.causal, query if depth == last else None)
         return self.ln_f(x)
 
 
@@ -92,7 +138,7 @@ class _Embedder(nn.Module):
         self.action = nn.Linear(act_dim, cfg.embed_dim)
         self.timestep = nn.Embedding(cfg.max_timestep, cfg.embed_dim)
         self.ln = nn.LayerNorm(cfg.embed_dim)
-        self.drop = nn.Dropout(cfg.dropout)
+        self.drop = Dropout(cfg.dropout)
 
 
 def _interleave(*tokens: torch.Tensor) -> torch.Tensor:
@@ -141,13 +187,18 @@ class ContextPolicy(nn.Module):
         self.register_buffer("action_bias", (action_high + action_low) / 2)
 
     def forward(self, states: torch.Tensor, actions: torch.Tensor, z: torch.Tensor,
-                timesteps: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """z (B,Z) is placed in every step's context token; returns actions (B,T,A)."""
+                timesteps: torch.Tensor, mask: torch.Tensor,
+                last_only: bool = False) -> torch.Tensor:
+        """z (B,Z) is placed in every step's context token; returns actions (B,T,A), or
+        (B,1,A) for the newest step only with ``last_only`` (what acting needs)."""
         e = self.embed
         B, T, _ = states.shape
         time = e.timestep(timesteps)
         ctx = self.context(z).unsqueeze(1).expand(B, T, -1)
         x = _interleave(ctx + time, e.state(states) + time, e.action(actions) + time)
-        h = self.body(e.drop(e.ln(x)), mask.repeat_interleave(3, dim=1))
-        state_tokens = h.view(B, T, 3, -1)[:, :, 1]
+        valid = mask.repeat_interleave(3, dim=1)
+        if last_only:
+            state_tokens = self.body(e.drop(e.ln(x)), valid, query=3 * T - 2)
+        else:
+            state_tokens = self.body(e.drop(e.ln(x)), valid).view(B, T, 3, -1)[:, :, 1]
         return torch.tanh(self.head(state_tokens)) * self.action_scale + self.action_bias

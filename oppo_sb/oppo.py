@@ -481,7 +481,8 @@ class OPPO:
         else:
             z = self.z_star if self._context is None else self._context
         z = z.expand(batch.states.shape[0], -1)
-        predicted = self.policy(batch.states, batch.actions, z, batch.timesteps, batch.mask)
+        predicted = self.policy(batch.states, batch.actions, z, batch.timesteps, batch.mask,
+                                last_only=True)
         return predicted[:, -1].cpu().numpy()
 
     # ---------------------------------------------------------------------------- model files

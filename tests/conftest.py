@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import gymnasium as gym
-import oppo_sb.envs  # noqa: F401  (registers oppo_sb/PointGoal-v0)
 import pytest
-from oppo_sb.envs import toy_dataset
 
+import oppo_sb.envs  # noqa: F401  (registers oppo_sb/PointGoal-v0)
 from oppo_sb import OPPO, OPPOConfig, PreferenceSet, TrajectoryDataset, scripted_preferences
+from oppo_sb.envs import toy_dataset
 
 TINY = OPPOConfig(context_len=5, batch_size=16, pref_batch_size=16, n_layer=1, embed_dim=16,
                   encoder_heads=2, policy_heads=1, z_dim=4, warmup_steps=10, dropout=0.1,

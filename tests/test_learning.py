@@ -2,12 +2,12 @@
 
 import gymnasium as gym
 import numpy as np
-from oppo_sb.envs import toy_dataset
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from oppo_sb import OPPO, OPPOConfig, scripted_preferences
+from oppo_sb.envs import toy_dataset
 
 CONFIG = OPPOConfig(context_len=10, batch_size=64, pref_batch_size=64, n_layer=1, embed_dim=32,
                     z_dim=16, warmup_steps=100, learning_rate=1e-3, dropout=0.0,

@@ -73,3 +73,24 @@ def test_left_padded_rows_give_no_nan_in_causal_mode():
     x = torch.randn(2, 6, 16)
     valid = torch.tensor([[False] * 5 + [True], [True] * 6])
     assert torch.isfinite(body(x, valid)).all()
+
+
+def test_last_only_equals_the_full_forward():
+    pol = ContextPolicy(5, 2, CFG, -torch.ones(2), torch.ones(2)).eval()
+    s, a, t, m = _inputs()
+    z = torch.randn(3, 4)
+    m[0, :3] = False
+    full = pol(s, a, z, t, m)[:, -1:]
+    assert torch.allclose(pol(s, a, z, t, m, last_only=True), full, atol=1e-6)
+    m[:] = True
+    assert torch.allclose(pol(s, a, z, t, m, last_only=True), pol(s, a, z, t, m)[:, -1:],
+                          atol=1e-6)
+
+
+def test_dropout_drops_the_requested_share_and_keeps_the_mean():
+    from oppo_sb.nets import dropout
+    x = torch.ones(200_000)
+    y = dropout(x, 0.1, training=True)
+    assert abs((y == 0).float().mean().item() - 0.1) < 0.005
+    assert abs(y.mean().item() - 1.0) < 0.01
+    assert torch.equal(dropout(x, 0.1, training=False), x)
