@@ -5,10 +5,11 @@ Importing this package registers ``oppo_sb/PointGoal-v0`` with gymnasium.
 
 import gymnasium as gym
 
+from oppo_sb.envs.history import HistoryWrapper
+from oppo_sb.envs.toy import PointGoalEnv, toy_dataset
+
 if "oppo_sb/PointGoal-v0" not in gym.registry:
     gym.register("oppo_sb/PointGoal-v0", entry_point="oppo_sb.envs.toy:PointGoalEnv",
                  max_episode_steps=40)
 
-from oppo_sb.envs.toy import PointGoalEnv, toy_dataset
-
-__all__ = ["PointGoalEnv", "toy_dataset"]
+__all__ = ["HistoryWrapper", "PointGoalEnv", "toy_dataset"]

@@ -1,0 +1,70 @@
+"""HistoryWrapper: the K-step context inside the observation, for stateless ``predict``."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from oppo_sb.errors import OPPOError
+from oppo_sb.history import ContextBuffer
+
+
+class HistoryWrapper(gym.Wrapper[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray],
+                     gym.utils.RecordConstructorArgs):
+    """Observations become ``{"observation": (K, S), "action": (K, A), "timestep": (K,),
+    "mask": (K,)}`` holding the last K steps, newest last; ``mask`` marks real steps. The
+    newest step's action is zero (it is yet to be chosen). ``OPPO.predict`` reads this form
+    without a ``state``, so ``evaluate_policy`` and any VecEnv work unchanged.
+
+    :param env: an env with flat Box observation and action spaces
+    :param context_len: K, the model's ``config.context_len``
+    """
+
+    def __init__(self, env: gym.Env[np.ndarray, np.ndarray], context_len: int = 20) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, context_len=context_len)
+        gym.Wrapper.__init__(self, env)
+        obs_space, act_space = env.observation_space, env.action_space
+        for name, space in (("observation", obs_space), ("action", act_space)):
+            if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
+                raise OPPOError(f"HistoryWrapper needs a flat Box {name} space, got {space}")
+        if context_len < 1:
+            raise OPPOError(f"context_len must be >= 1, got {context_len}")
+        assert isinstance(obs_space, gym.spaces.Box) and isinstance(act_space, gym.spaces.Box)
+        self.context_len = context_len
+
+        def stacked(space: gym.spaces.Box) -> gym.spaces.Box:
+            # Padded slots hold zeros, so zero must lie inside the bounds.
+            low = np.minimum(np.tile(space.low, (context_len, 1)), 0)
+            high = np.maximum(np.tile(space.high, (context_len, 1)), 0)
+            return gym.spaces.Box(low.astype(np.float32), high.astype(np.float32),
+                                  dtype=np.float32)
+
+        self.observation_space = gym.spaces.Dict({
+            "observation": stacked(obs_space),
+            "action": stacked(act_space),
+            "timestep": gym.spaces.Box(0, np.iinfo(np.int64).max, (context_len,), np.int64),
+            "mask": gym.spaces.MultiBinary(context_len),
+        })
+        self._buffer = ContextBuffer.empty(1, context_len, obs_space.shape[0],
+                                           act_space.shape[0])
+
+    def _observation(self) -> dict[str, np.ndarray]:
+        b = self._buffer
+        return {"observation": b.observations[0].copy(), "action": b.actions[0].copy(),
+                "timestep": b.timesteps[0].copy(), "mask": b.mask[0].astype(np.int8)}
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
+              ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._buffer.clear(np.ones(1, dtype=bool))
+        self._buffer.push(np.asarray(obs, dtype=np.float32)[None])
+        return self._observation(), info
+
+    def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], Any, bool, bool,
+                                                dict[str, Any]]:
+        self._buffer.record(np.asarray(action, dtype=np.float32).reshape(1, -1))
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._buffer.push(np.asarray(obs, dtype=np.float32)[None])
+        return self._observation(), reward, terminated, truncated, info
