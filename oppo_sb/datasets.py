@@ -29,6 +29,9 @@ TASKS: dict[str, Task] = {
     "hopper": Task("hopper", "Hopper-v5", -20.272305, 3234.3),
     "walker2d": Task("walker2d", "Walker2d-v5", 1.629008, 4592.3),
     "halfcheetah": Task("halfcheetah", "HalfCheetah-v5", -280.178953, 12135.0),
+    # The toy task of oppo_sb.envs; reference returns measured from its scripted policies
+    # (uniform random and goal-seeking behaviour, see oppo_sb.envs.toy).
+    "pointgoal": Task("pointgoal", "oppo_sb/PointGoal-v0", -38.0, -9.0),
 }
 KINDS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 

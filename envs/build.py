@@ -1,0 +1,301 @@
+"""Build D4RL-style datasets locally: train a behaviour policy with SB3, stop at "medium".
+
+Recipe (D4RL's, Fu et al. 2020, on gymnasium's v5 MuJoCo tasks): SAC is trained until its
+deterministic evaluation return reaches ``medium_fraction`` of the way from D4RL's random
+to its expert score (1/3 by default). Then
+- ``medium``: rollouts of that policy (stochastic SAC actions), ``medium_steps`` steps;
+- ``medium-replay``: every complete episode the SAC agent played while training;
+- ``random``: rollouts of uniformly random actions, ``random_steps`` steps;
+- with ``expert_train_steps > 0``: training goes on for that many more steps, ``expert``
+  records the resulting policy and ``medium-expert`` is medium followed by expert.
+Datasets are written to the local Minari store as ``oppo-sb/<task>/<kind>-v0`` with D4RL's
+reference scores, so normalised scores use the usual 0-100 scale. Checkpoints in
+``workdir`` let an interrupted build resume where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from oppo_sb.datasets import TASKS, Task, local_id
+from oppo_sb.envs.recording import write_minari
+from oppo_sb.errors import OPPOError
+
+
+@dataclass(frozen=True)
+class Budget:
+    """How much to spend on a build (env steps unless stated)."""
+
+    max_train_steps: int = 300_000
+    """Give up if the behaviour policy is not "medium" after this many training steps."""
+    eval_every: int = 5_000
+    """Evaluate (and checkpoint) the behaviour policy this often."""
+    eval_episodes: int = 5
+    medium_fraction: float = 1 / 3
+    """Stop when evaluation reaches random + fraction * (expert - random)."""
+    medium_steps: int = 1_000_000
+    random_steps: int = 100_000
+    expert_train_steps: int = 0
+    """Extra training after medium for the expert policy; 0 builds no expert data."""
+    expert_steps: int = 1_000_000
+    learning_starts: int = 5_000
+    net_arch: tuple[int, ...] = (256, 256)
+    batch_size: int = 256
+
+
+@dataclass
+class BuildState:
+    """What a checkpoint remembers besides the SAC agent itself."""
+
+    trained_steps: int = 0
+    medium_reached: bool = False
+    evaluations: list[tuple[int, float]] = field(default_factory=list)
+
+
+class EpisodeRecorder(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray]):
+    """Keeps every complete episode the wrapped env plays (medium-replay's source)."""
+
+    def __init__(self, env: gym.Env[np.ndarray, np.ndarray]) -> None:
+        super().__init__(env)
+        self.episodes: list[dict[str, np.ndarray]] = []
+        self._current: dict[str, list[Any]] = {}
+
+    def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self._current = {"observations": [obs], "actions": [], "rewards": [],
+                         "terminations": []}
+        return obs, info
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, Any, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        cur = self._current
+        cur["observations"].append(obs)
+        cur["actions"].append(np.asarray(action, np.float32))
+        cur["rewards"].append(float(reward))
+        cur["terminations"].append(bool(terminated))
+        if terminated or truncated:
+            self.episodes.append({k: np.asarray(v) for k, v in cur.items()})
+        return obs, reward, terminated, truncated, info
+
+
+def make_env(env_id: str) -> gym.Env[Any, Any]:
+    try:
+        return gym.make(env_id)
+    except gym.error.Error as exc:
+        raise OPPOError(f"environment {env_id!r} is not available ({exc}); install "
+                        "gymnasium[mujoco] or register the env") from None
+    except ImportError as exc:
+        raise OPPOError(f"environment {env_id!r} needs a missing package ({exc.name}); "
+                        "install gymnasium[mujoco]") from None
+
+
+def rollouts(env: gym.Env[Any, Any], act: Callable[[np.ndarray], np.ndarray], seed: int,
+             steps: int = 0, episodes: int = 0) -> list[dict[str, np.ndarray]]:
+    """Complete episodes, until they total ``steps`` steps and number ``episodes``."""
+    out: list[dict[str, np.ndarray]] = []
+    total = 0
+    while total < steps or len(out) < episodes:
+        obs, _ = env.reset(seed=seed + len(out))
+        cur: dict[str, list[Any]] = {"observations": [obs], "actions": [], "rewards": [],
+                                     "terminations": []}
+        done = False
+        while not done:
+            action = act(obs)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            cur["observations"].append(obs)
+            cur["actions"].append(np.asarray(action, np.float32))
+            cur["rewards"].append(float(reward))
+            cur["terminations"].append(bool(terminated))
+            done = terminated or truncated
+        out.append({key: np.asarray(v) for key, v in cur.items()})
+        total += len(cur["actions"])
+    return out
+
+
+def _save_episodes(path: Path, episodes: Sequence[dict[str, np.ndarray]]) -> None:
+    lengths = np.array([len(e["actions"]) for e in episodes], dtype=np.int64)
+    arrays = {k: np.concatenate([e[k] for e in episodes]) if episodes else np.zeros(0)
+              for k in ("observations", "actions", "rewards", "terminations")}
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, lengths=lengths, **arrays)
+    os.replace(tmp, path)
+
+
+def _load_episodes(path: Path) -> list[dict[str, np.ndarray]]:
+    if not path.exists():
+        return []
+    with np.load(path, allow_pickle=False) as data:
+        lengths = data["lengths"]
+        out, a, o = [], 0, 0
+        for n in lengths:
+            out.append({"observations": data["observations"][o:o + n + 1],
+                        "actions": data["actions"][a:a + n], "rewards": data["rewards"][a:a + n],
+                        "terminations": data["terminations"][a:a + n]})
+            a, o = a + n, o + n + 1
+        return out
+
+
+class Builder:
+    """Trains the behaviour policy and writes the datasets of one task.
+
+    :param task: a key of ``oppo_sb.datasets.TASKS`` or a :class:`Task`
+    :param budget: step budgets and SAC sizes
+    :param seed: seeds SAC, the environments and the rollouts
+    :param workdir: checkpoint folder (default ``~/.cache/oppo-sb/build/<task>-seed<seed>``)
+    :param progress: called with (message) as the build proceeds
+    """
+
+    def __init__(self, task: str | Task, budget: Budget | None = None, seed: int = 0,
+                 workdir: str | os.PathLike[str] | None = None,
+                 progress: Callable[[str], None] | None = None) -> None:
+        if isinstance(task, str):
+            if task not in TASKS:
+                raise OPPOError(f"unknown task {task!r}; known tasks: {', '.join(TASKS)}")
+            task = TASKS[task]
+        self.task = task
+        self.budget = budget or Budget()
+        self.seed = seed
+        default = Path("~/.cache/oppo-sb/build").expanduser() / f"{task.name}-seed{seed}"
+        self.workdir = Path(workdir) if workdir is not None else default
+        self.progress = progress or (lambda message: None)
+        self.target = task.random_score + self.budget.medium_fraction * (
+            task.expert_score - task.random_score)
+
+    # ------------------------------------------------------------------ behaviour policy
+    def _agent(self, env: gym.Env[Any, Any]) -> Any:
+        from stable_baselines3 import SAC
+
+        checkpoint = self.workdir / "behaviour.zip"
+        if checkpoint.exists():
+            agent = SAC.load(checkpoint, env=env, device="cpu")
+            replay = self.workdir / "replay_buffer.pkl"
+            if replay.exists():
+                agent.load_replay_buffer(replay)
+            return agent
+        b = self.budget
+        return SAC("MlpPolicy", env, learning_starts=b.learning_starts, batch_size=b.batch_size,
+                   policy_kwargs={"net_arch": list(b.net_arch)}, seed=self.seed, device="cpu",
+                   verbose=0)
+
+    def _state(self) -> BuildState:
+        path = self.workdir / "state.json"
+        if not path.exists():
+            return BuildState()
+        raw = json.loads(path.read_text())
+        return BuildState(raw["trained_steps"], raw["medium_reached"],
+                          [tuple(e) for e in raw["evaluations"]])  # type: ignore[misc]
+
+    def _checkpoint(self, agent: Any, state: BuildState, recorder: EpisodeRecorder) -> None:
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        agent.save(self.workdir / "behaviour.zip")
+        agent.save_replay_buffer(self.workdir / "replay_buffer.pkl")
+        _save_episodes(self.workdir / "replay_episodes.npz", recorder.episodes)
+        tmp = self.workdir / "state.json.tmp"
+        tmp.write_text(json.dumps(asdict(state)))
+        os.replace(tmp, self.workdir / "state.json")
+
+    def evaluate(self, agent: Any, env: gym.Env[Any, Any]) -> float:
+        """Mean return of the deterministic policy over ``eval_episodes`` episodes."""
+        episodes = rollouts(env, lambda o: agent.predict(o, deterministic=True)[0],
+                            seed=10_000 + self.seed, episodes=self.budget.eval_episodes)
+        return float(np.mean([e["rewards"].sum() for e in episodes]))
+
+    def train_to_medium(self) -> tuple[Any, list[dict[str, np.ndarray]], BuildState]:
+        """Train (or resume) SAC until its evaluation return reaches the medium target."""
+        recorder = EpisodeRecorder(make_env(self.task.env_id))
+        recorder.episodes = _load_episodes(self.workdir / "replay_episodes.npz")
+        recorder.reset(seed=self.seed + len(recorder.episodes))
+        eval_env = make_env(self.task.env_id)
+        agent = self._agent(recorder)
+        state = self._state()
+        b = self.budget
+        while not state.medium_reached:
+            if state.trained_steps >= b.max_train_steps:
+                best = max((r for _, r in state.evaluations), default=float("nan"))
+                raise OPPOError(
+                    f"the behaviour policy did not reach medium ({self.target:.1f}) within "
+                    f"{b.max_train_steps} training steps (best evaluation {best:.1f}); raise "
+                    "the budget (--max-train-steps)")
+            chunk = min(b.eval_every, b.max_train_steps - state.trained_steps)
+            agent.learn(chunk, reset_num_timesteps=False)
+            state.trained_steps += chunk
+            score = self.evaluate(agent, eval_env)
+            state.evaluations.append((state.trained_steps, score))
+            state.medium_reached = score >= self.target
+            self._checkpoint(agent, state, recorder)
+            self.progress(f"{self.task.name}: {state.trained_steps} steps, evaluation "
+                          f"{score:.1f} (medium target {self.target:.1f})")
+        return agent, recorder.episodes, state
+
+    # ------------------------------------------------------------------------- datasets
+    def build(self, kinds: Sequence[str] = ("medium", "medium-replay", "random")
+              ) -> dict[str, Any]:
+        """Write the requested datasets; returns them by kind as ``MinariDataset``s."""
+        import minari
+
+        unknown = [k for k in kinds if k not in ("medium", "medium-replay", "random",
+                                                 "expert", "medium-expert")]
+        if unknown:
+            raise OPPOError(f"unknown dataset kind(s) {', '.join(unknown)}")
+        if {"expert", "medium-expert"} & set(kinds) and self.budget.expert_train_steps <= 0:
+            raise OPPOError("expert data needs a budget with expert_train_steps > 0")
+        existing = [local_id(self.task.name, k) for k in kinds
+                    if local_id(self.task.name, k) in minari.list_local_datasets()]
+        if existing:
+            raise OPPOError(f"{', '.join(existing)} already exist locally; delete them first "
+                            "(minari delete <id>)")
+        env = make_env(self.task.env_id)
+        episodes: dict[str, list[dict[str, np.ndarray]]] = {}
+        recipe: dict[str, Any] = {"budget": asdict(self.budget), "seed": self.seed,
+                                  "env_id": self.task.env_id, "behaviour": "SB3 SAC"}
+        if {"medium", "medium-replay", "medium-expert", "expert"} & set(kinds):
+            agent, replay, state = self.train_to_medium()
+            recipe["medium_training_steps"] = state.trained_steps
+            recipe["medium_evaluation_return"] = state.evaluations[-1][1]
+            episodes["medium-replay"] = replay
+            if {"medium", "medium-expert"} & set(kinds):
+                self.progress(f"{self.task.name}: recording medium rollouts")
+                episodes["medium"] = rollouts(
+                    env, lambda o: agent.predict(o, deterministic=False)[0],
+                    seed=self.seed + 1_000_000, steps=self.budget.medium_steps)
+            if {"expert", "medium-expert"} & set(kinds):
+                self.progress(f"{self.task.name}: training on to expert")
+                agent.learn(self.budget.expert_train_steps, reset_num_timesteps=False)
+                recipe["expert_evaluation_return"] = self.evaluate(agent, make_env(
+                    self.task.env_id))
+                episodes["expert"] = rollouts(
+                    env, lambda o: agent.predict(o, deterministic=False)[0],
+                    seed=self.seed + 2_000_000, steps=self.budget.expert_steps)
+                episodes["medium-expert"] = episodes["medium"] + episodes["expert"]
+        if "random" in kinds:
+            space = env.action_space
+            space.seed(self.seed)
+            episodes["random"] = rollouts(env, lambda o: space.sample(),
+                                          seed=self.seed + 3_000_000,
+                                          steps=self.budget.random_steps)
+        out = {}
+        for kind in kinds:
+            eps = episodes[kind]
+            if not eps:
+                raise OPPOError(f"no complete episode for {kind}; raise the budget")
+            returns = [float(e["rewards"].sum()) for e in eps]
+            self.progress(f"{self.task.name}-{kind}: {len(eps)} episodes, "
+                          f"{sum(len(e['actions']) for e in eps)} steps, return "
+                          f"{np.mean(returns):.1f} +- {np.std(returns):.1f}")
+            out[kind] = write_minari(
+                local_id(self.task.name, kind), [e["observations"] for e in eps],
+                [e["actions"] for e in eps], [e["rewards"] for e in eps],
+                env=self.task.env_id, terminations=[e["terminations"] for e in eps],
+                ref_min_score=self.task.random_score, ref_max_score=self.task.expert_score,
+                algorithm_name=recipe["behaviour"], author="oppo-sb local builder",
+                description=f"D4RL-style {kind} data built locally by oppo-sb. Recipe: "
+                            f"{json.dumps(recipe)}")
+        return out

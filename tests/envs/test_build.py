@@ -1,0 +1,88 @@
+"""The local D4RL-style builder, on PointGoal with a tiny budget (seconds)."""
+
+import minari
+import numpy as np
+import pytest
+
+from oppo_sb import OPPOError
+from oppo_sb.data import TrajectoryDataset
+from oppo_sb.envs.build import Budget, Builder
+
+TINY_BUDGET = Budget(max_train_steps=6000, eval_every=500, eval_episodes=3, medium_steps=400,
+                     random_steps=200, learning_starts=200, net_arch=(32, 32), batch_size=64)
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    root = tmp_path_factory.mktemp("build")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("MINARI_DATASETS_PATH", str(root / "minari"))
+    messages = []
+    builder = Builder("pointgoal", TINY_BUDGET, seed=0, workdir=root / "work",
+                      progress=messages.append)
+    out = builder.build()
+    yield builder, out, messages, root
+    mp.undo()
+
+
+def test_builds_three_minari_datasets(built):
+    _, out, _, root = built
+    assert set(out) == {"medium", "medium-replay", "random"}
+    ids = set(minari.list_local_datasets())
+    assert {"oppo-sb/pointgoal/medium-v0", "oppo-sb/pointgoal/medium-replay-v0",
+            "oppo-sb/pointgoal/random-v0"} <= ids
+    medium = minari.load_dataset("oppo-sb/pointgoal/medium-v0")
+    metadata = medium.storage.metadata
+    assert medium.total_steps >= 400 and metadata["ref_max_score"] == -9.0
+    assert metadata["ref_min_score"] == -38.0 and "Recipe" in metadata["description"]
+    TrajectoryDataset.from_minari(medium)
+
+
+def test_stops_once_the_policy_is_medium(built):
+    builder, _, messages, _ = built
+    state = builder._state()
+    assert state.medium_reached and state.evaluations[-1][1] >= builder.target
+    assert all(score < builder.target for _, score in state.evaluations[:-1])
+    assert any("medium target" in m for m in messages)
+
+
+def test_medium_replay_is_what_training_saw(built):
+    builder, out, _, _ = built
+    replay = out["medium-replay"]
+    assert replay.total_steps <= builder._state().trained_steps
+    assert replay.total_steps > builder._state().trained_steps - 40  # only the last is cut
+
+
+def test_an_interrupted_build_resumes(built, tmp_path, monkeypatch):
+    builder, _, _, root = built
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "store"))
+    again = Builder("pointgoal", TINY_BUDGET, seed=0, workdir=root / "work")
+    agent, replay, state = again.train_to_medium()  # nothing left to train
+    assert state.trained_steps == builder._state().trained_steps
+    assert len(replay) > 0
+    assert agent.num_timesteps == state.trained_steps
+
+
+def test_a_budget_too_small_for_medium(tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "store"))
+    small = Budget(max_train_steps=100, eval_every=100, eval_episodes=1, learning_starts=1000,
+                   net_arch=(8,))
+    with pytest.raises(OPPOError, match="did not reach medium.*raise the budget"):
+        Builder("pointgoal", small, workdir=tmp_path / "w").build(["medium"])
+
+
+def test_unknown_task_and_env(tmp_path):
+    from oppo_sb.datasets import Task
+    with pytest.raises(OPPOError, match="unknown task 'ant'"):
+        Builder("ant")
+    with pytest.raises(OPPOError, match="not available"):
+        Builder(Task("x", "NoSuchEnv-v0", 0.0, 1.0), workdir=tmp_path).build(["random"])
+
+
+def test_random_data_is_seeded(tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "a"))
+    a = Builder("pointgoal", TINY_BUDGET, seed=3, workdir=tmp_path / "w").build(["random"])
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "b"))
+    b = Builder("pointgoal", TINY_BUDGET, seed=3, workdir=tmp_path / "w").build(["random"])
+    ea, eb = next(a["random"].iterate_episodes()), next(b["random"].iterate_episodes())
+    assert np.array_equal(ea.actions, eb.actions)
