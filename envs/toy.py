@@ -15,6 +15,7 @@ import gymnasium as gym
 import numpy as np
 
 from oppo_sb.data import TrajectoryDataset
+from oppo_sb.datasets import TASKS
 
 GOAL = np.array([0.6, 0.6], dtype=np.float32)
 HORIZON = 40
@@ -89,4 +90,6 @@ def toy_dataset(n_episodes: int = 150, seed: int = 0) -> TrajectoryDataset:
                              episodes["rewards"], dataset_id="oppo-sb/pointgoal/mixed-v0",
                              observation_space=space.observation_space,
                              action_space=space.action_space,
-                             env_spec=gym.spec("oppo_sb/PointGoal-v0"))
+                             env_spec=gym.spec("oppo_sb/PointGoal-v0"),
+                             ref_scores=(TASKS["pointgoal"].random_score,
+                                         TASKS["pointgoal"].expert_score))

@@ -45,7 +45,7 @@ class TrajectoryDataset:
                  episode_ids: Sequence[int] | None = None, dataset_id: str | None = None,
                  observation_space: gym.spaces.Space[Any] | None = None,
                  action_space: gym.spaces.Space[Any] | None = None,
-                 env_spec: Any = None) -> None:
+                 env_spec: Any = None, ref_scores: tuple[float, float] | None = None) -> None:
         if len(observations) == 0:
             raise OPPOError("the dataset has no episodes; give at least one episode")
         if len(observations) != len(actions):
@@ -86,6 +86,8 @@ class TrajectoryDataset:
         self.episode_ids = ids.astype(np.int64)
         self.dataset_id = dataset_id
         self.env_spec = env_spec
+        self.ref_scores = ref_scores
+        """(ref_min_score, ref_max_score) for normalised scores, when known."""
         for name, values in (("observations", self.observations), ("actions", self.actions),
                              ("rewards", self.rewards)):
             if values is not None and not np.isfinite(values).all():
@@ -120,8 +122,11 @@ class TrajectoryDataset:
             env_spec = dataset.env_spec
         except Exception:  # a dataset without a recorded environment
             env_spec = None
+        meta = dataset.storage.metadata
+        refs = (meta.get("ref_min_score"), meta.get("ref_max_score"))
         return cls(observations, actions, rewards, ids, dataset_id=dataset.id,
-                   observation_space=obs_space, action_space=act_space, env_spec=env_spec)
+                   observation_space=obs_space, action_space=act_space, env_spec=env_spec,
+                   ref_scores=None if None in refs else (float(refs[0]), float(refs[1])))
 
     @property
     def num_episodes(self) -> int:

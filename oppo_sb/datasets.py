@@ -72,3 +72,11 @@ def resolve_dataset_id(spec: str) -> str:
                         "or give a full Minari id such as mujoco/hopper/medium-v0")
     raise OPPOError(f"malformed dataset id {text!r}; Minari ids look like "
                     "namespace/name-v0 (e.g. mujoco/hopper/medium-v0)")
+
+
+def normalized_score(raw: float, ref_scores: tuple[float, float] | None) -> float | None:
+    """D4RL's scale: 100 * (raw - ref_min) / (ref_max - ref_min); None when refs are unknown."""
+    if ref_scores is None:
+        return None
+    low, high = ref_scores
+    return 100 * (raw - low) / (high - low)

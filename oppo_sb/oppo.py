@@ -131,6 +131,10 @@ class OPPO:
         self.tensorboard_log = tensorboard_log
         self.num_timesteps = 0
         self.dataset_id: str | None = None
+        self.env_id: str | None = None
+        """Gymnasium id of the dataset's environment, when the dataset records one."""
+        self.ref_scores: tuple[float, float] | None = None
+        """The dataset's (ref_min_score, ref_max_score), for normalised scores."""
         self._env_spec: Any = None
         self._custom_logger = False
         self._logger: Logger | None = None
@@ -201,8 +205,11 @@ class OPPO:
             self.state_mean, self.state_std = data.state_stats()
         self._stats_fitted = True
         self.dataset_id = data.dataset_id
-        if self.env is None and data.env_spec is not None:
-            self._env_spec = data.env_spec
+        self.ref_scores = data.ref_scores or self.ref_scores
+        if data.env_spec is not None:
+            self.env_id = data.env_spec.id
+            if self.env is None:
+                self._env_spec = data.env_spec
         train_prefs, val_prefs = self._split_preferences(prefs)
         if reset_num_timesteps:
             self.num_timesteps = 0
@@ -499,6 +506,8 @@ class OPPO:
             "num_timesteps": self.num_timesteps,
             "seed": self.seed,
             "dataset_id": self.dataset_id,
+            "env_id": self.env_id,
+            "ref_scores": list(self.ref_scores) if self.ref_scores else None,
             "rng_state": self._rng.bit_generator.state,
         }
         weights = {**{f"encoder.{k}": v for k, v in self.encoder.state_dict().items()},
@@ -528,6 +537,8 @@ class OPPO:
             model._stats_fitted = bool(data["stats_fitted"])
             model.num_timesteps = int(data["num_timesteps"])
             model.dataset_id = data["dataset_id"]
+            model.env_id = data["env_id"]
+            model.ref_scores = tuple(data["ref_scores"]) if data["ref_scores"] else None
             model._rng.bit_generator.state = data["rng_state"]
             model._torch_rng = optimizer["torch_rng"]
             _load_optimizer("encoder_policy", model.optimizer, optimizer)

@@ -26,7 +26,7 @@ def built(tmp_path_factory):
 
 
 def test_builds_three_minari_datasets(built):
-    _, out, _, root = built
+    _, out, _, _ = built
     assert set(out) == {"medium", "medium-replay", "random"}
     ids = set(minari.list_local_datasets())
     assert {"oppo-sb/pointgoal/medium-v0", "oppo-sb/pointgoal/medium-replay-v0",
