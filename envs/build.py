@@ -122,8 +122,9 @@ def rollouts(env: gym.Env[Any, Any], act: Callable[[np.ndarray], np.ndarray], se
 
 def _save_episodes(path: Path, episodes: Sequence[dict[str, np.ndarray]]) -> None:
     lengths = np.array([len(e["actions"]) for e in episodes], dtype=np.int64)
-    arrays = {k: np.concatenate([e[k] for e in episodes]) if episodes else np.zeros(0)
-              for k in ("observations", "actions", "rewards", "terminations")}
+    arrays: dict[str, Any] = {
+        k: np.concatenate([e[k] for e in episodes]) if episodes else np.zeros(0)
+        for k in ("observations", "actions", "rewards", "terminations")}
     tmp = path.with_name(path.name + ".tmp.npz")
     np.savez(tmp, lengths=lengths, **arrays)
     os.replace(tmp, path)
@@ -191,7 +192,7 @@ class Builder:
             return BuildState()
         raw = json.loads(path.read_text())
         return BuildState(raw["trained_steps"], raw["medium_reached"],
-                          [tuple(e) for e in raw["evaluations"]])  # type: ignore[misc]
+                          [(int(t), float(r)) for t, r in raw["evaluations"]])
 
     def _checkpoint(self, agent: Any, state: BuildState, recorder: EpisodeRecorder) -> None:
         self.workdir.mkdir(parents=True, exist_ok=True)

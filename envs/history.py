@@ -24,7 +24,7 @@ class HistoryWrapper(gym.Wrapper[dict[str, np.ndarray], np.ndarray, np.ndarray, 
 
     def __init__(self, env: gym.Env[np.ndarray, np.ndarray], context_len: int = 20) -> None:
         gym.utils.RecordConstructorArgs.__init__(self, context_len=context_len)
-        gym.Wrapper.__init__(self, env)
+        gym.Wrapper.__init__(self, env)  # type: ignore[misc]
         obs_space, act_space = env.observation_space, env.action_space
         for name, space in (("observation", obs_space), ("action", act_space)):
             if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
@@ -41,7 +41,7 @@ class HistoryWrapper(gym.Wrapper[dict[str, np.ndarray], np.ndarray, np.ndarray, 
             return gym.spaces.Box(low.astype(np.float32), high.astype(np.float32),
                                   dtype=np.float32)
 
-        self.observation_space = gym.spaces.Dict({
+        self.observation_space = gym.spaces.Dict({  # type: ignore[assignment]
             "observation": stacked(obs_space),
             "action": stacked(act_space),
             "timestep": gym.spaces.Box(0, np.iinfo(np.int64).max, (context_len,), np.int64),
