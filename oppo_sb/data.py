@@ -202,14 +202,28 @@ class TrajectoryDataset:
             self.gather(np.array([p]), np.array([k]), np.array([length])) for _, p, k in
             (best, worst))
 
-    def sample_windows(self, rng: np.random.Generator, batch_size: int, context_len: int) -> Batch:
-        """Windows of up to K steps ending at a uniformly drawn step (so episodes are drawn in
-        proportion to their length); windows near an episode's start are left-padded."""
+    def window_index(self, rng: np.random.Generator, batch_size: int, context_len: int
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(positions, starts, lengths) of windows of up to K steps ending at a uniformly drawn
+        step, so episodes are drawn in proportion to their length."""
         ends = rng.integers(0, self.num_steps, size=batch_size)
         positions = np.searchsorted(self.offsets, ends, side="right") - 1
         end_steps = ends - self.offsets[positions]
         starts = np.maximum(end_steps - context_len + 1, 0)
-        return self.gather(positions, starts, end_steps - starts + 1, context_len)
+        return positions, starts, end_steps - starts + 1
+
+    def sample_windows(self, rng: np.random.Generator, batch_size: int, context_len: int) -> Batch:
+        """Windows from :meth:`window_index`, left-padded to K steps."""
+        return self.gather(*self.window_index(rng, batch_size, context_len), context_len)
+
+    def segment_returns(self, positions: np.ndarray, starts: np.ndarray,
+                        lengths: np.ndarray) -> np.ndarray:
+        """Sum of rewards of each segment ``[start, start + length)``."""
+        if self.rewards is None:
+            raise OPPOError("segment returns need a dataset with rewards")
+        cumulative = np.concatenate([[0.0], np.cumsum(self.rewards, dtype=np.float64)])
+        first = self.offsets[positions] + starts
+        return cumulative[first + lengths] - cumulative[first]
 
 
 DEFAULT_DATASETS_PATH = os.path.join("~", ".minari", "datasets")

@@ -66,10 +66,10 @@ def resolve_dataset_id(spec: str) -> str:
         return local_id(task.name, kind)
     if _ID_RE.match(text):
         return text
-    if "/" not in text and "-v" not in text:
-        aliases = ", ".join(f"{t}-{k}" for t in TASKS for k in ("medium", "medium-replay"))
-        raise OPPOError(f"unknown dataset alias {text!r}; known aliases include {aliases}, "
-                        "or give a full Minari id such as mujoco/hopper/medium-v0")
+    if _ALIAS_RE.match(text) and "-v" not in text:
+        raise OPPOError(f"unknown dataset alias {text!r}; aliases are <task>-<kind> with task "
+                        f"in {', '.join(TASKS)} and kind in {', '.join(KINDS)}, or give a "
+                        "full Minari id such as mujoco/hopper/medium-v0")
     raise OPPOError(f"malformed dataset id {text!r}; Minari ids look like "
                     "namespace/name-v0 (e.g. mujoco/hopper/medium-v0)")
 

@@ -1,0 +1,445 @@
+"""The ``oppo-sb`` command: build datasets, label preferences, train, evaluate, inspect."""
+
+from __future__ import annotations
+
+import ast
+import functools
+import inspect
+import sys
+import traceback
+from collections.abc import Callable
+from dataclasses import fields
+from pathlib import Path
+from typing import Any, TypeVar
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from oppo_sb.config import OPPOConfig
+from oppo_sb.errors import OPPOError
+
+app = typer.Typer(help="Offline Preference-guided Policy Optimization (OPPO) from the shell.",
+                  no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False)
+datasets_app = typer.Typer(help="Local Minari datasets: list them, build D4RL-style ones.",
+                           no_args_is_help=True)
+app.add_typer(datasets_app, name="datasets")
+console = Console()
+_state = {"debug": False}
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+EMBEDDED_STEPS = 1000
+EMBEDDED_CONFIG = {"context_len": 10, "n_layer": 1, "embed_dim": 32, "learning_rate": 1e-3,
+                   "warmup_steps": 100, "dropout": 0.0, "max_timestep": 64}
+"""The main job without --dataset: PointGoal (oppo_sb.envs.toy), small enough for a minute."""
+
+
+@app.callback()
+def _main(debug: bool = typer.Option(False, "--debug", help="Show Python tracebacks.")) -> None:
+    _state["debug"] = debug
+
+
+def friendly(func: F) -> F:
+    """Turn user errors into one line on stderr and exit code 2 (tracebacks with --debug)."""
+
+    @functools.wraps(func)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return func(*args, **kwargs)
+        except (OPPOError, FileNotFoundError, IsADirectoryError, PermissionError) as exc:
+            if _state["debug"]:
+                traceback.print_exc()
+            message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            typer.echo(f"error: {message}", err=True)
+            raise typer.Exit(2) from None
+
+    return wrapper  # type: ignore[return-value]
+
+
+# ---------------------------------------------------------------------------------- config
+def _config_docs() -> dict[str, str]:
+    """Field docstrings of OPPOConfig (attribute docstrings are not kept at run time)."""
+    import oppo_sb.config as module
+
+    tree = ast.parse(inspect.getsource(module))
+    docs: dict[str, str] = {}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ClassDef) and node.name == "OPPOConfig":
+            body = node.body
+            for first, second in zip(body, body[1:], strict=False):
+                if isinstance(first, ast.AnnAssign) and isinstance(first.target, ast.Name) \
+                        and isinstance(second, ast.Expr) \
+                        and isinstance(second.value, ast.Constant):
+                    docs[first.target.id] = " ".join(str(second.value.value).split())
+    return docs
+
+
+def _with_config_options(func: F) -> F:
+    """Add one ``--field`` option per OPPOConfig field to a command (None = not given)."""
+    docs = _config_docs()
+    sig = inspect.signature(func)
+    params = [p for p in sig.parameters.values() if p.kind != p.VAR_KEYWORD]
+    for f in fields(OPPOConfig):
+        kind = {"int": int, "float": float, "bool": bool, "str": str}[str(f.type)]
+        flag = f"--{f.name.replace('_', '-')}"
+        decls = [f"{flag}/--no-{f.name.replace('_', '-')}"] if kind is bool else [flag]
+        option = typer.Option(None, *decls, help=f"{docs.get(f.name, '')} (default: {f.default})", rich_help_panel="OPPO config (overrides --config)")
+        params.append(inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY,
+                                        default=option, annotation=kind | None))
+    func.__signature__ = sig.replace(parameters=params)  # type: ignore[attr-defined]
+    return func
+
+
+def _load_config(path: Path | None, overrides: dict[str, Any],
+                 base: dict[str, Any] | None = None) -> OPPOConfig:
+    values: dict[str, Any] = dict(base or {})
+    if path is not None:
+        import yaml
+
+        try:
+            loaded = yaml.safe_load(path.read_text())
+        except yaml.YAMLError as exc:
+            raise OPPOError(f"{path} is not valid YAML ({str(exc).splitlines()[0]})") from None
+        if not isinstance(loaded, dict):
+            raise OPPOError(f"{path} must hold a mapping of OPPOConfig fields")
+        values.update(loaded)
+    values.update({k: v for k, v in overrides.items() if v is not None})
+    return OPPOConfig.from_dict(values)
+
+
+# --------------------------------------------------------------------------------- helpers
+def _dataset(spec: str) -> Any:
+    from oppo_sb.data import as_trajectory_dataset
+
+    return as_trajectory_dataset(spec)
+
+
+def _make_vec_env(env_id: str, n_envs: int) -> Any:
+    import gymnasium as gym
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    import oppo_sb.envs  # noqa: F401  (registers the toy env)
+    from oppo_sb.envs.build import make_env
+
+    make_env(env_id).close()  # a clear error if the env is missing
+    return DummyVecEnv([lambda: Monitor(gym.make(env_id))] * n_envs)
+
+
+def _evaluate(model: Any, env_id: str, episodes: int, seed: int) -> tuple[float, float]:
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    venv = _make_vec_env(env_id, min(episodes, 4))
+    venv.seed(seed)
+    mean, std = evaluate_policy(model, venv, n_eval_episodes=episodes)
+    return float(mean), float(std)
+
+
+def _score_line(label: str, mean: float, std: float, refs: tuple[float, float] | None) -> str:
+    from oppo_sb.datasets import normalized_score
+
+    line = f"{label:<22} return {mean:9.1f} +- {std:7.1f}"
+    norm = normalized_score(mean, refs)
+    if norm is not None and refs is not None:
+        line += f"   normalised {norm:6.1f} +- {100 * std / (refs[1] - refs[0]):5.1f}"
+    return line
+
+
+# ----------------------------------------------------------------------------------- train
+@app.command()
+@friendly
+@_with_config_options
+def train(
+    dataset: str = typer.Option(None, "--dataset", "-d", help="Minari id (minari:<id> or an "
+                                "alias such as minari:hopper-medium). Default: the embedded "
+                                "PointGoal task, trained in about a minute."),
+    preferences: Path = typer.Option(None, "--preferences", "-p", help="An oppo-prefs folder "
+                                     "or zip. Without it a scripted teacher labels pairs."),
+    queries: int = typer.Option(1000, help="Scripted teacher budget (pairs) when no "
+                                "--preferences are given."),
+    segment_len: int = typer.Option(None, help="Scripted segment length (default: "
+                                    "context_len)."),
+    steps: int = typer.Option(None, help="Gradient steps (default: 100000; 1000 for the "
+                              "embedded task). With --resume: train until this total."),
+    output: Path = typer.Option(Path("oppo_model.zip"), "--output", "-o", help="Model file."),
+    config: Path = typer.Option(None, "--config", "-c", help="YAML file of OPPOConfig fields."),
+    seed: int = typer.Option(0, help="Seed of the model, sampling and the scripted teacher."),
+    device: str = typer.Option("auto", help="cpu, cuda or auto."),
+    log_dir: Path = typer.Option(None, help="Write csv and tensorboard logs here."),
+    eval_env: str = typer.Option(None, help="Gymnasium env id for evaluation (default: "
+                                 "the dataset's env)."),
+    eval_freq: int = typer.Option(0, help="Evaluate every N gradient steps (0: only at the "
+                                  "end)."),
+    eval_episodes: int = typer.Option(10, help="Episodes per evaluation."),
+    checkpoint_freq: int = typer.Option(0, help="Save a checkpoint every N steps next to "
+                                        "--output (0: never)."),
+    resume: Path = typer.Option(None, help="Continue training from this model file."),
+    **config_fields: Any,
+) -> None:
+    """Train OPPO on a dataset and preferences, save the model, report returns."""
+    from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
+    from stable_baselines3.common.logger import configure
+
+    from oppo_sb import OPPO
+    from oppo_sb.preferences import PreferenceSet, scripted_preferences
+
+    if dataset is None:
+        from oppo_sb.envs import toy_dataset
+
+        console.print("[bold]No --dataset given: the embedded PointGoal task[/] (a point "
+                      "that should reach a goal; the data mixes good, bad and random "
+                      "behaviour).")
+        data = toy_dataset(150, seed=0)
+        base = EMBEDDED_CONFIG
+        total = steps or EMBEDDED_STEPS
+    else:
+        data = _dataset(dataset)
+        base, total = {}, steps or 100_000
+    cfg = _load_config(config, config_fields, base)
+    if preferences is not None:
+        prefs = PreferenceSet.load(preferences)
+    else:
+        length = segment_len or cfg.context_len
+        console.print(f"[bold yellow]SCRIPTED PREFERENCES[/]: no --preferences given, so a "
+                      f"scripted teacher labels {queries} pairs of {length}-step segments by "
+                      "their true return.")
+        prefs = scripted_preferences(data, queries, length, seed=seed)
+    if resume is not None:
+        model = OPPO.load(resume, device=device)
+        remaining = max(total - model.num_timesteps, 0)
+        console.print(f"Resuming {resume} at step {model.num_timesteps}; {remaining} to go.")
+    else:
+        model = OPPO(data.observation_space, data.action_space, cfg, seed=seed, device=device)
+        remaining = total
+    if log_dir is not None:
+        model.set_logger(configure(str(log_dir), ["csv", "tensorboard"]))
+    env_id = eval_env or (data.env_spec.id if data.env_spec is not None else None)
+    callbacks: list[Any] = []
+    if eval_freq > 0:
+        if env_id is None:
+            raise OPPOError("--eval-freq needs an environment: pass --eval-env")
+        callbacks.append(EvalCallback(_make_vec_env(env_id, 1), eval_freq=eval_freq,
+                                      n_eval_episodes=eval_episodes, verbose=0))
+    if checkpoint_freq > 0:
+        callbacks.append(CheckpointCallback(checkpoint_freq, str(output.parent / "checkpoints"),
+                                            name_prefix=output.stem))
+    model.learn(data, prefs, remaining, callback=callbacks, progress_bar=True,
+                reset_num_timesteps=resume is None, log_interval=100 if log_dir else 0)
+    path = model.save(output)
+    console.print(f"Saved {path} ({model.num_timesteps} gradient steps).")
+    if env_id is None or data.rewards is None:
+        return
+    mean, std = _evaluate(model, env_id, eval_episodes, seed)
+    returns = data.episode_returns()
+    refs = data.ref_scores
+    console.print(_score_line("policy under z*", mean, std, refs), highlight=False)
+    for label, value in (("dataset best", returns.max()), ("dataset mean", returns.mean()),
+                         ("dataset worst", returns.min())):
+        console.print(_score_line(label, float(value), 0.0, refs), highlight=False)
+
+
+# -------------------------------------------------------------------------------- evaluate
+@app.command()
+@friendly
+def evaluate(
+    model_path: Path = typer.Argument(..., help="A model file written by train."),
+    episodes: int = typer.Option(10, "--episodes", "-n", help="Evaluation episodes."),
+    env: str = typer.Option(None, help="Gymnasium env id (default: the dataset's env)."),
+    context: str = typer.Option("z_star", help="z_star, best, worst (the dataset's best / "
+                                "worst segment's embedding) or a .npy file of z."),
+    dataset: str = typer.Option(None, help="Dataset for --context best/worst (default: the "
+                                "model's training dataset)."),
+    seed: int = typer.Option(0, help="Seed of the evaluation envs."),
+) -> None:
+    """Evaluate a model with SB3's evaluate_policy: raw and normalised return."""
+    from oppo_sb import OPPO
+
+    model = OPPO.load(model_path, device="cpu")
+    env_id = env or model.env_id
+    if env_id is None:
+        raise OPPOError("the model does not know its environment; pass --env")
+    if episodes < 1:
+        raise OPPOError("--episodes must be >= 1")
+    z = None
+    if context in ("best", "worst"):
+        spec = dataset or model.dataset_id
+        if spec is None:
+            raise OPPOError(f"--context {context} needs --dataset")
+        best, worst = _dataset(spec).extreme_segments(model.config.context_len)
+        z = model.encode(best if context == "best" else worst)[0]
+    elif context != "z_star":
+        path = Path(context)
+        if path.suffix != ".npy":
+            raise OPPOError(f"--context must be z_star, best, worst or a .npy file, not "
+                            f"{context!r}")
+        z = np.load(path, allow_pickle=False)
+    with model.using_context(z):
+        mean, std = _evaluate(model, env_id, episodes, seed)
+    console.print(f"{model_path} on {env_id}, {episodes} episodes, context {context}")
+    console.print(_score_line(f"context {context}", mean, std, model.ref_scores),
+                  highlight=False)
+
+
+# ----------------------------------------------------------------------------------- label
+@app.command()
+@friendly
+def label(
+    dataset: str = typer.Argument(..., help="Minari id (minari:<id> or alias)."),
+    output: Path = typer.Option(..., "--output", "-o", help="Folder (or .zip) to write."),
+    queries: int = typer.Option(1000, help="Number of labelled pairs."),
+    segment_len: int = typer.Option(20, help="Steps per segment."),
+    tie_threshold: float = typer.Option(0.0, help="Return gap at or below which a pair is a "
+                                        "tie (y = 0.5)."),
+    mistake_rate: float = typer.Option(0.0, help="Probability of flipping a label."),
+    gamma: float = typer.Option(1.0, help="Discount of rewards inside a segment."),
+    seed: int = typer.Option(0, help="Seed of the pair sampling and the mistakes."),
+) -> None:
+    """Label segment pairs with a scripted teacher (true returns) as an oppo-prefs set."""
+    from oppo_sb.preferences import scripted_preferences
+
+    data = _dataset(dataset)
+    prefs = scripted_preferences(data, queries, segment_len, tie_threshold, mistake_rate,
+                                 gamma, seed)
+    path = prefs.save(output)
+    y = prefs["y"]
+    console.print(f"Wrote {len(prefs)} scripted pairs to {path} (j preferred {np.mean(y == 1):.0%}"
+                  f", i preferred {np.mean(y == 0):.0%}, ties {np.mean(y == 0.5):.0%}).")
+
+
+# -------------------------------------------------------------------------------- datasets
+@datasets_app.command("list")
+@friendly
+def datasets_list() -> None:
+    """Show local Minari datasets: id, episodes, steps, return range."""
+    import minari
+
+    table = Table("id", "episodes", "steps", "return min", "return max")
+    for dataset_id in sorted(minari.list_local_datasets()):
+        dataset = minari.load_dataset(dataset_id)
+        returns = [float(np.sum(e["rewards"])) for e in
+                   dataset.storage.get_episodes(range(dataset.total_episodes))]
+        table.add_row(dataset_id, str(dataset.total_episodes), str(dataset.total_steps),
+                      f"{min(returns):.1f}", f"{max(returns):.1f}")
+    console.print(table)
+
+
+@datasets_app.command("build")
+@friendly
+def datasets_build(
+    target: str = typer.Argument(..., help="A task (hopper, walker2d, halfcheetah, pointgoal: "
+                                 "builds medium, medium-replay, random) or an alias such as "
+                                 "hopper-medium."),
+    seed: int = typer.Option(0, help="Seed of the behaviour policy and rollouts."),
+    max_train_steps: int = typer.Option(300_000, help="Give up if SAC is not medium by then."),
+    medium_steps: int = typer.Option(1_000_000, help="Steps of medium rollouts."),
+    random_steps: int = typer.Option(100_000, help="Steps of random rollouts."),
+    expert_train_steps: int = typer.Option(0, help="Extra SAC steps for expert data (0: no "
+                                           "expert / medium-expert)."),
+    expert_steps: int = typer.Option(1_000_000, help="Steps of expert rollouts."),
+    eval_every: int = typer.Option(5_000, help="Evaluate and checkpoint SAC this often."),
+    learning_starts: int = typer.Option(5_000, help="SAC's random warm-up steps."),
+    net_arch: str = typer.Option("256,256", help="SAC hidden layer sizes."),
+) -> None:
+    """Build D4RL-style datasets locally (SB3 SAC trained to 'medium')."""
+    from oppo_sb.datasets import TASKS, parse_alias
+    from oppo_sb.envs.build import Budget, Builder
+
+    alias = parse_alias(target.removeprefix("minari:"))
+    if alias is not None:
+        task, kinds = alias[0], [alias[1]]
+    elif target in TASKS:
+        task, kinds = TASKS[target], ["medium", "medium-replay", "random"]
+    else:
+        raise OPPOError(f"unknown task or alias {target!r}; try one of {', '.join(TASKS)} or "
+                        "hopper-medium")
+    try:
+        layers = tuple(int(n) for n in net_arch.split(","))
+    except ValueError:
+        raise OPPOError(f"--net-arch must be comma-separated integers, not {net_arch!r}") from None
+    budget = Budget(max_train_steps=max_train_steps, medium_steps=medium_steps,
+                    random_steps=random_steps, expert_train_steps=expert_train_steps,
+                    expert_steps=expert_steps, eval_every=eval_every,
+                    learning_starts=learning_starts, net_arch=layers)
+    builder = Builder(task, budget, seed=seed, progress=lambda m: console.print(m))
+    for kind, dataset in builder.build(kinds).items():
+        console.print(f"built {dataset.id}: {dataset.total_episodes} episodes, "
+                      f"{dataset.total_steps} steps ({kind})")
+
+
+# --------------------------------------------------------------------------------- inspect
+@app.command("inspect")
+@friendly
+def inspect_model(
+    model_path: Path = typer.Argument(..., help="A model file written by train."),
+    dataset: str = typer.Option(None, help="Dataset to embed (default: the training one)."),
+    segments: int = typer.Option(1000, help="Dataset windows to embed."),
+    plot: Path = typer.Option(None, help="Save a PCA picture of the embeddings here (PNG)."),
+    seed: int = typer.Option(0, help="Seed of the window sampling."),
+) -> None:
+    """Print a model's config and where z* sits among dataset segment embeddings."""
+    from oppo_sb import OPPO
+
+    model = OPPO.load(model_path, device="cpu")
+    table = Table("field", "value", title=f"{model_path} ({model.num_timesteps} steps, "
+                  f"dataset {model.dataset_id}, env {model.env_id})")
+    for key, value in model.config.to_dict().items():
+        table.add_row(key, str(value))
+    console.print(table)
+    spec = dataset or model.dataset_id
+    if spec is None:
+        return
+    data = _dataset(spec)
+    index = data.window_index(np.random.default_rng(seed), segments, model.config.context_len)
+    z = model.encode(data.gather(*index, model.config.context_len))
+    returns = data.segment_returns(*index) if data.rewards is not None else np.zeros(len(z))
+    distance = np.linalg.norm(z - model.z_star.detach().numpy(), axis=1)
+    mean_dist = np.linalg.norm(z[:, None] - z[None], axis=-1).mean(1)
+    z_star_mean = float(distance.mean())
+    q = np.quantile(distance, [0, 0.25, 0.5, 0.75, 1])
+    rank = float((mean_dist < z_star_mean).mean() * 100)
+    stats = Table("min", "25%", "median", "75%", "max", "z* percentile",
+                  title=f"distance from z* to {segments} dataset windows")
+    stats.add_row(*(f"{v:.3f}" for v in q), f"{rank:.0f}")
+    console.print(stats)
+    console.print("z* percentile: share of windows whose mean distance to the other windows "
+                  "is below z*'s (low: z* is central, high: z* lies outside the data).")
+    near = distance <= np.quantile(distance, 0.1)
+    console.print(f"mean window return: nearest 10% to z* {returns[near].mean():.2f}, all "
+                  f"{returns.mean():.2f}")
+    if plot is not None:
+        _plot_pca(z, model.z_star.detach().numpy(), returns, plot)
+        console.print(f"saved {plot}")
+
+
+def _plot_pca(z: np.ndarray, z_star: np.ndarray, returns: np.ndarray, path: Path) -> None:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise OPPOError("--plot needs matplotlib: pip install 'oppo-sb[plot]'") from None
+    centre = z.mean(0)
+    _, _, vt = np.linalg.svd(z - centre, full_matrices=False)
+    xy, star = (z - centre) @ vt[:2].T, (z_star - centre) @ vt[:2].T
+    fig, ax = plt.subplots(figsize=(6, 5))
+    points = ax.scatter(xy[:, 0], xy[:, 1], c=returns, s=8, cmap="viridis")
+    ax.scatter(*star, marker="*", s=300, c="red", edgecolors="black", label="z*")
+    fig.colorbar(points, label="window return")
+    ax.set_xlabel("PC 1")
+    ax.set_ylabel("PC 2")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main() -> None:
+    """Entry point of the ``oppo-sb`` script."""
+    app(prog_name="oppo-sb")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

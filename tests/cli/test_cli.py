@@ -1,0 +1,120 @@
+"""The oppo-sb command, driven through typer's CliRunner on tiny data."""
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from oppo_sb import OPPO
+from oppo_sb.cli.main import app
+
+runner = CliRunner()
+TINY = ["--context-len", "5", "--n-layer", "1", "--embed-dim", "16", "--z-dim", "4",
+        "--batch-size", "16", "--pref-batch-size", "16", "--warmup-steps", "10",
+        "--max-timestep", "64"]
+BUILD = ["--max-train-steps", "6000", "--eval-every", "500", "--learning-starts", "200",
+         "--net-arch", "32,32", "--medium-steps", "400", "--random-steps", "200"]
+
+
+def invoke(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def test_help_lists_every_command_and_config_field():
+    out = invoke("--help").output
+    for command in ("train", "evaluate", "label", "inspect", "datasets"):
+        assert command in out
+    train_help = invoke("train", "--help").output
+    for flag in ("--z-dim", "--alpha", "--warmup-steps", "--resume", "--log-dir"):
+        assert flag in train_help
+    assert "(default: 0.5)" in train_help
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cli")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("MINARI_DATASETS_PATH", str(root / "minari"))
+    mp.setenv("HOME", str(root / "home"))
+    yield root
+    mp.undo()
+
+
+def test_end_to_end_build_label_train_evaluate(store):
+    built = invoke("datasets", "build", "pointgoal-medium", *BUILD)
+    assert built.exit_code == 0, built.output
+    assert "oppo-sb/pointgoal/medium-v0" in invoke("datasets", "list").output
+    labelled = invoke("label", "minari:pointgoal-medium", "--queries", "50", "--segment-len",
+                      "5", "-o", store / "prefs")
+    assert labelled.exit_code == 0, labelled.output
+    meta = json.loads((store / "prefs" / "metadata.json").read_text())
+    assert meta["dataset_id"] == "oppo-sb/pointgoal/medium-v0" and meta["source"] == "scripted"
+    trained = invoke("train", "--dataset", "minari:pointgoal-medium", "-p", store / "prefs",
+                     "--steps", "20", "-o", store / "m.zip", "--eval-episodes", "2",
+                     "--log-dir", store / "logs", *TINY)
+    assert trained.exit_code == 0, trained.output
+    assert "policy under z*" in trained.output and "dataset best" in trained.output
+    assert (store / "logs" / "progress.csv").exists()
+    model = OPPO.load(store / "m.zip")
+    assert model.num_timesteps == 20 and model.env_id == "oppo_sb/PointGoal-v0"
+    for context in ("z_star", "worst"):
+        evaluated = invoke("evaluate", store / "m.zip", "--episodes", "2", "--context", context)
+        assert evaluated.exit_code == 0, evaluated.output
+        assert "normalised" in evaluated.output
+    inspected = invoke("inspect", store / "m.zip", "--segments", "50", "--plot",
+                       store / "z.png")
+    assert inspected.exit_code == 0, inspected.output
+    assert "z* percentile" in inspected.output and (store / "z.png").exists()
+    resumed = invoke("train", "--dataset", "minari:pointgoal-medium", "-p", store / "prefs",
+                     "--steps", "30", "-o", store / "m2.zip", "--resume", store / "m.zip",
+                     "--eval-episodes", "1")
+    assert resumed.exit_code == 0, resumed.output
+    assert OPPO.load(store / "m2.zip").num_timesteps == 30
+
+
+def test_train_without_preferences_says_it_is_scripted(tmp_path):
+    out = invoke("train", "--steps", "5", "-o", tmp_path / "m.zip", "--eval-episodes", "1",
+                 "--queries", "40", *TINY)
+    assert out.exit_code == 0, out.output
+    assert "SCRIPTED PREFERENCES" in out.output and "dataset mean" in out.output
+
+
+def test_yaml_config_and_options(tmp_path):
+    (tmp_path / "c.yaml").write_text("z_dim: 6\nalpha: 0.0\n")
+    out = invoke("train", "--steps", "3", "-o", tmp_path / "m.zip", "--config",
+                 tmp_path / "c.yaml", "--eval-episodes", "1", "--queries", "40",
+                 *[a for a in TINY if a not in ("--z-dim", "4")])
+    assert out.exit_code == 0, out.output
+    cfg = OPPO.load(tmp_path / "m.zip").config
+    assert cfg.z_dim == 6 and cfg.alpha == 0.0
+
+
+@pytest.mark.parametrize("args, message", [
+    (["evaluate", "missing.zip"], "does not exist"),
+    (["train", "--dataset", "minari:hopper-mediocre"], "unknown dataset alias"),
+    (["train", "--dataset", "not an id!"], "malformed dataset id"),
+    (["train", "--steps", "1", "--preferences", "nowhere/"], "does not exist"),
+    (["datasets", "build", "ant"], "unknown task or alias"),
+    (["train", "--steps", "1", "--z-dim", "0"], "z_dim must be a positive integer"),
+])
+def test_user_errors_are_one_line_with_exit_code_2(args, message, tmp_path):
+    out = runner.invoke(app, args)
+    assert out.exit_code == 2, out.output
+    assert message in out.stderr
+    assert "Traceback" not in out.output and len(out.stderr.strip().splitlines()) == 1
+
+
+def test_corrupt_model_file(tmp_path):
+    (tmp_path / "bad.zip").write_bytes(b"PK\x03\x04 nonsense")
+    out = runner.invoke(app, ["evaluate", str(tmp_path / "bad.zip")])
+    assert out.exit_code == 2 and "corrupt" in out.stderr
+
+
+def test_label_writes_a_valid_set(tmp_path, store):
+    out = invoke("label", "minari:pointgoal-medium", "--queries", "30", "--segment-len", "4",
+                 "--mistake-rate", "0.5", "-o", tmp_path / "p.zip")
+    assert out.exit_code == 0, out.output
+    from oppo_sb.preferences import PreferenceSet
+    prefs = PreferenceSet.load(tmp_path / "p.zip")
+    assert len(prefs) == 30 and np.all(prefs["length"] == 4)
