@@ -5,7 +5,7 @@ from __future__ import annotations
 import ast
 import functools
 import inspect
-import sys
+import itertools
 import traceback
 from collections.abc import Callable
 from dataclasses import fields
@@ -68,7 +68,7 @@ def _config_docs() -> dict[str, str]:
     for node in ast.walk(tree):
         if isinstance(node, ast.ClassDef) and node.name == "OPPOConfig":
             body = node.body
-            for first, second in zip(body, body[1:], strict=False):
+            for first, second in itertools.pairwise(body):
                 if isinstance(first, ast.AnnAssign) and isinstance(first.target, ast.Name) \
                         and isinstance(second, ast.Expr) \
                         and isinstance(second.value, ast.Constant):
@@ -85,7 +85,8 @@ def _with_config_options(func: F) -> F:
         kind = {"int": int, "float": float, "bool": bool, "str": str}[str(f.type)]
         flag = f"--{f.name.replace('_', '-')}"
         decls = [f"{flag}/--no-{f.name.replace('_', '-')}"] if kind is bool else [flag]
-        option = typer.Option(None, *decls, help=f"{docs.get(f.name, '')} (default: {f.default})", rich_help_panel="OPPO config (overrides --config)")
+        option = typer.Option(None, *decls, help=f"{docs.get(f.name, '')} (default: "
+                              f"{f.default})", rich_help_panel="OPPO config (overrides --config)")
         params.append(inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY,
                                         default=option, annotation=kind | None))
     func.__signature__ = sig.replace(parameters=params)  # type: ignore[attr-defined]
@@ -133,17 +134,23 @@ def _evaluate(model: Any, env_id: str, episodes: int, seed: int) -> tuple[float,
 
     venv = _make_vec_env(env_id, min(episodes, 4))
     venv.seed(seed)
-    mean, std = evaluate_policy(model, venv, n_eval_episodes=episodes)
-    return float(mean), float(std)
+    returns, _ = evaluate_policy(model, venv, n_eval_episodes=episodes,
+                                 return_episode_rewards=True)
+    return float(np.mean(returns)), float(np.std(returns))
 
 
-def _score_line(label: str, mean: float, std: float, refs: tuple[float, float] | None) -> str:
+def _score_line(label: str, mean: float, std: float | None,
+                refs: tuple[float, float] | None) -> str:
+    """``label  return mean +- std  normalised ...``; no spread for single figures."""
     from oppo_sb.datasets import normalized_score
 
-    line = f"{label:<22} return {mean:9.1f} +- {std:7.1f}"
+    spread = f" +- {std:7.1f}" if std is not None else " " * 11
+    line = f"{label:<22} return {mean:9.1f}{spread}"
     norm = normalized_score(mean, refs)
     if norm is not None and refs is not None:
-        line += f"   normalised {norm:6.1f} +- {100 * std / (refs[1] - refs[0]):5.1f}"
+        line += f"   normalised {norm:6.1f}"
+        if std is not None:
+            line += f" +- {100 * std / (refs[1] - refs[0]):5.1f}"
     return line
 
 
@@ -192,7 +199,7 @@ def train(
                       "that should reach a goal; the data mixes good, bad and random "
                       "behaviour).")
         data = toy_dataset(150, seed=0)
-        base = EMBEDDED_CONFIG
+        base: dict[str, Any] = EMBEDDED_CONFIG
         total = steps or EMBEDDED_STEPS
     else:
         data = _dataset(dataset)
@@ -237,7 +244,7 @@ def train(
     console.print(_score_line("policy under z*", mean, std, refs), highlight=False)
     for label, value in (("dataset best", returns.max()), ("dataset mean", returns.mean()),
                          ("dataset worst", returns.min())):
-        console.print(_score_line(label, float(value), 0.0, refs), highlight=False)
+        console.print(_score_line(label, float(value), None, refs), highlight=False)
 
 
 # -------------------------------------------------------------------------------- evaluate
@@ -306,6 +313,27 @@ def label(
     y = prefs["y"]
     console.print(f"Wrote {len(prefs)} scripted pairs to {path} (j preferred {np.mean(y == 1):.0%}"
                   f", i preferred {np.mean(y == 0):.0%}, ties {np.mean(y == 0.5):.0%}).")
+
+
+@app.command()
+@friendly
+def convert(
+    source: Path = typer.Argument(..., help="Preference Transformer label folder, or a "
+                                  "Uni-RLHF-style .pkl / .npz label file."),
+    dataset: str = typer.Option(..., "--dataset", "-d", help="The Minari dataset the labels "
+                                "index into (global indices follow its episode order)."),
+    length: int = typer.Option(..., help="Segment length the labels were made with (PT: "
+                               "query_len, often 100)."),
+    output: Path = typer.Option(..., "--output", "-o", help="Folder (or .zip) to write."),
+) -> None:
+    """Import human labels from Preference Transformer / Uni-RLHF into oppo-prefs."""
+    from oppo_sb.convert import from_global_indices, read_label_file
+
+    data = _dataset(dataset)
+    first, second, labels = read_label_file(source)
+    prefs = from_global_indices(data, first, second, labels, length, origin=str(source))
+    path = prefs.save(output)
+    console.print(f"Wrote {len(prefs)} pairs from {source} to {path}.")
 
 
 # -------------------------------------------------------------------------------- datasets
@@ -426,7 +454,7 @@ def _plot_pca(z: np.ndarray, z_star: np.ndarray, returns: np.ndarray, path: Path
     xy, star = (z - centre) @ vt[:2].T, (z_star - centre) @ vt[:2].T
     fig, ax = plt.subplots(figsize=(6, 5))
     points = ax.scatter(xy[:, 0], xy[:, 1], c=returns, s=8, cmap="viridis")
-    ax.scatter(*star, marker="*", s=300, c="red", edgecolors="black", label="z*")
+    ax.scatter(star[0], star[1], marker="*", s=300, c="red", edgecolors="black", label="z*")
     fig.colorbar(points, label="window return")
     ax.set_xlabel("PC 1")
     ax.set_ylabel("PC 2")
@@ -442,4 +470,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    main()

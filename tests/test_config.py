@@ -36,3 +36,14 @@ def test_rejects_bad_values(changes, match):
 def test_unknown_fields_are_named():
     with pytest.raises(OPPOError, match="unknown config field.*zdim"):
         OPPOConfig.from_dict({"zdim": 8})
+
+
+def test_benchmark_configs_load():
+    from pathlib import Path
+
+    import yaml
+
+    files = sorted(Path(__file__).parent.parent.glob("benchmarks/configs/*.yaml"))
+    assert len(files) == 6
+    for path in files:
+        assert OPPOConfig.from_dict(yaml.safe_load(path.read_text())) == OPPOConfig()

@@ -118,3 +118,18 @@ def test_label_writes_a_valid_set(tmp_path, store):
     from oppo_sb.preferences import PreferenceSet
     prefs = PreferenceSet.load(tmp_path / "p.zip")
     assert len(prefs) == 30 and np.all(prefs["length"] == 4)
+
+
+def test_convert_a_preference_transformer_folder(tmp_path, store):
+    import pickle
+    folder = tmp_path / "pt"
+    folder.mkdir()
+    (folder / "indices_num2").write_bytes(pickle.dumps(np.array([0, 45])))
+    (folder / "indices_2_num2").write_bytes(pickle.dumps(np.array([90, 3])))
+    (folder / "label_human").write_bytes(pickle.dumps([1, -1]))
+    out = invoke("convert", folder, "--dataset", "minari:pointgoal-medium", "--length", "5",
+                 "-o", tmp_path / "prefs")
+    assert out.exit_code == 0, out.output
+    from oppo_sb.preferences import PreferenceSet
+    prefs = PreferenceSet.load(tmp_path / "prefs")
+    assert prefs["y"].tolist() == [1.0, 0.5] and prefs["start_i"].tolist() == [0, 5]
