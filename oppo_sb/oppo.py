@@ -39,6 +39,8 @@ from oppo_sb.save_util import box_from_json, box_to_json, model_path, read_model
 
 HISTORY_KEYS = ("observation", "action", "timestep", "mask")
 """Keys of the observation dict that ``oppo_sb.envs.HistoryWrapper`` produces."""
+HELD_OUT_EVAL_PAIRS = 512
+"""Held-out pairs scored at each log dump (a fixed subset keeps logging cheap)."""
 
 
 @dataclass
@@ -165,7 +167,10 @@ class OPPO:
     def get_env(self) -> VecEnv | None:
         """The env given at construction, or the dataset's own env once ``learn`` saw one."""
         if self.env is None and self._env_spec is not None:
-            self.env = DummyVecEnv([lambda: gym.make(self._env_spec)])
+            try:
+                self.env = DummyVecEnv([lambda: gym.make(self._env_spec)])
+            except (gym.error.Error, ImportError):  # the dataset's env is not installed here
+                self._env_spec = None
         return self.env
 
     def set_env(self, env: Any) -> None:
@@ -349,8 +354,9 @@ class OPPO:
     def _record_progress(self, val_prefs: PreferenceSet | None, data: TrajectoryDataset,
                          steps_per_second: float) -> None:
         if val_prefs is not None:
-            seg_i, seg_j = self._pair_segments(data, val_prefs, np.arange(len(val_prefs)))
-            y = torch.as_tensor(val_prefs["y"], dtype=torch.float32, device=self.device)
+            rows = np.arange(min(len(val_prefs), HELD_OUT_EVAL_PAIRS))
+            seg_i, seg_j = self._pair_segments(data, val_prefs, rows)
+            y = torch.as_tensor(val_prefs["y"][rows], dtype=torch.float32, device=self.device)
             z_i, z_j = self._encode_batch(seg_i), self._encode_batch(seg_j)
             z_pos, z_neg, weight = order_pairs(z_i, z_j, y)
             self.logger.record("eval/pref_accuracy_heldout",
