@@ -6,6 +6,7 @@ import ast
 import functools
 import inspect
 import itertools
+import sys
 import traceback
 from collections.abc import Callable
 from dataclasses import fields
@@ -465,8 +466,24 @@ def _plot_pca(z: np.ndarray, z_star: np.ndarray, returns: np.ndarray, path: Path
 
 
 def main() -> None:
-    """Entry point of the ``oppo-sb`` script."""
-    app(prog_name="oppo-sb")
+    """Entry point of the ``oppo-sb`` script: usage errors too end in one line and exit 2."""
+    from typer._click.exceptions import ClickException, NoArgsIsHelpError
+
+    try:
+        code = app(prog_name="oppo-sb", standalone_mode=False)
+    except NoArgsIsHelpError as exc:
+        typer.echo(exc.ctx.get_help() if exc.ctx else str(exc))
+        code = 0
+    except ClickException as exc:
+        commands = {c.name or (c.callback.__name__ if c.callback else "")
+                    for c in app.registered_commands}
+        commands |= {g.name for g in app.registered_groups if g.name}
+        words = [a for a in sys.argv[1:] if not a.startswith("-")]
+        hint = f"see 'oppo-sb {words[0]} --help'" if words and words[0] in commands \
+            else "see 'oppo-sb --help'"
+        typer.echo(f"error: {exc.format_message()} ({hint})", err=True)
+        code = exc.exit_code
+    sys.exit(code if isinstance(code, int) else 0)
 
 
 if __name__ == "__main__":

@@ -133,3 +133,18 @@ def test_convert_a_preference_transformer_folder(tmp_path, store):
     from oppo_sb.preferences import PreferenceSet
     prefs = PreferenceSet.load(tmp_path / "prefs")
     assert prefs["y"].tolist() == [1.0, 0.5] and prefs["start_i"].tolist() == [0, 5]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["train", "--steps", "abc"], "Invalid value for '--steps'"),
+    (["nosuch"], "No such command"),
+    (["evaluate"], "Missing argument"),
+])
+def test_usage_errors_from_the_script_are_one_line(args, message):
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, "-m", "oppo_sb.cli.main", *args], capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 2
+    assert out.stderr.startswith("error: ") and message in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
