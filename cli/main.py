@@ -319,20 +319,31 @@ def label(
 @app.command()
 @friendly
 def convert(
-    source: Path = typer.Argument(..., help="Preference Transformer label folder, or a "
-                                  "Uni-RLHF-style .pkl / .npz label file."),
+    source: Path = typer.Argument(..., help="A Preference Transformer label folder, a "
+                                  "Uni-RLHF-style .pkl / .npz label file, or an imitation "
+                                  "PreferenceDataset pickle (detected by its content)."),
     dataset: str = typer.Option(..., "--dataset", "-d", help="The Minari dataset the labels "
-                                "index into (global indices follow its episode order)."),
-    length: int = typer.Option(..., help="Segment length the labels were made with (PT: "
-                               "query_len, often 100)."),
+                                "point into (global indices follow its episode order)."),
+    length: int = typer.Option(None, help="Segment length of index-based labels (PT's "
+                               "query_len, often 100); imitation fragments carry their own."),
     output: Path = typer.Option(..., "--output", "-o", help="Folder (or .zip) to write."),
 ) -> None:
-    """Import human labels from Preference Transformer / Uni-RLHF into oppo-prefs."""
-    from oppo_sb.convert import from_global_indices, read_label_file
+    """Import human labels (Preference Transformer, Uni-RLHF, imitation) into oppo-prefs."""
+    from oppo_sb.convert import (
+        from_global_indices,
+        from_imitation,
+        is_imitation_file,
+        read_label_file,
+    )
 
     data = _dataset(dataset)
-    first, second, labels = read_label_file(source)
-    prefs = from_global_indices(data, first, second, labels, length, origin=str(source))
+    if is_imitation_file(source):
+        prefs = from_imitation(data, source)
+    else:
+        if length is None:
+            raise OPPOError("index-based labels need --length (the segment length)")
+        first, second, labels = read_label_file(source)
+        prefs = from_global_indices(data, first, second, labels, length, origin=str(source))
     path = prefs.save(output)
     console.print(f"Wrote {len(prefs)} pairs from {source} to {path}.")
 

@@ -11,7 +11,11 @@ Accepted inputs:
 - one ``.npz`` / ``.pkl`` file holding a mapping with the start indices under
   ``indices_1`` / ``indices`` / ``start_indices`` and ``indices_2`` / ``start_indices_2``, and the
   labels under ``human_label`` / ``label_human`` / ``labels`` / ``label`` (Uni-RLHF's keys).
-Pickles are read with an unpickler that builds only lists, numbers and numpy arrays.
+- imitation's ``PreferenceDataset`` (``.save`` pickles it): each fragment is located in the
+  dataset by its observations and actions; imitation's ``preferences`` (P(fragment 1
+  preferred)) become y = 1 - preference.
+Pickles are read with an unpickler that builds only lists, dicts, numbers, numpy arrays and
+inert stand-ins for imitation's two data classes; nothing else can be loaded.
 """
 
 from __future__ import annotations
@@ -38,8 +42,21 @@ _ALLOWED = {
 }
 
 
+class _Record:
+    """Inert stand-in for a pickled imitation object: it only receives its attributes."""
+
+
+_STAND_INS = {
+    ("imitation.algorithms.preference_comparisons", "PreferenceDataset"),
+    ("imitation.data.types", "TrajectoryWithRew"),
+    ("imitation.data.types", "Trajectory"),
+}
+
+
 class _RestrictedUnpickler(pickle.Unpickler):
     def find_class(self, module: str, name: str) -> Any:
+        if (module, name) in _STAND_INS:
+            return type(name, (_Record,), {})
         if (module, name) not in _ALLOWED:
             raise OPPOError(f"refusing to unpickle {module}.{name}: label files may hold only "
                             "lists, numbers and numpy arrays")
@@ -126,3 +143,67 @@ def from_global_indices(dataset: TrajectoryDataset, first: np.ndarray, second: n
                                  query_id=np.arange(count))
     prefs.validate(dataset)
     return prefs
+
+
+def is_imitation_file(path: str | Path) -> bool:
+    """Whether ``path`` is a pickle of imitation's ``PreferenceDataset``."""
+    source = Path(path)
+    if not source.is_file() or source.suffix == ".npz":
+        return False
+    try:
+        content = safe_unpickle(source.read_bytes())
+    except OPPOError:
+        return False
+    return hasattr(content, "fragments1")
+
+
+def from_imitation(dataset: TrajectoryDataset, path: str | Path) -> PreferenceSet:
+    """Pairs from an imitation ``PreferenceDataset`` pickle whose fragments come from
+    ``dataset`` (each fragment must match a segment's observations and actions)."""
+    source = Path(path)
+    if not source.is_file():
+        raise OPPOError(f"imitation preference file {source} does not exist")
+    content = safe_unpickle(source.read_bytes())
+    if not all(hasattr(content, k) for k in ("fragments1", "fragments2", "preferences")):
+        raise OPPOError(f"{source} is not an imitation PreferenceDataset")
+    index: dict[bytes, list[int]] = {}
+    for g, row in enumerate(np.round(dataset.observations, 4)):
+        index.setdefault(row.tobytes(), []).append(g)
+    columns: dict[str, list[int]] = {"episode_id_i": [], "start_i": [], "episode_id_j": [],
+                                     "start_j": [], "length": []}
+    for k, pair in enumerate(zip(content.fragments1, content.fragments2, strict=True)):
+        lengths = {len(f.acts) for f in pair}
+        if len(lengths) != 1:
+            raise OPPOError(f"pair {k}: fragments differ in length {sorted(lengths)}; oppo-prefs "
+                            "pairs compare segments of one length")
+        for side, fragment in zip(("i", "j"), pair, strict=True):
+            g = _locate(dataset, index, np.asarray(fragment.obs), np.asarray(fragment.acts))
+            if g is None:
+                raise OPPOError(f"pair {k}: fragment {side} matches no segment of the dataset; "
+                                "were the labels made on another dataset?")
+            pos = int(np.searchsorted(dataset.offsets, g, side="right") - 1)
+            columns[f"episode_id_{side}"].append(int(dataset.episode_ids[pos]))
+            columns[f"start_{side}"].append(int(g - dataset.offsets[pos]))
+        columns["length"].append(lengths.pop())
+    y = 1.0 - np.asarray(content.preferences, dtype=np.float64)
+    prefs = PreferenceSet.create(columns["episode_id_i"], columns["start_i"],
+                                 columns["episode_id_j"], columns["start_j"],
+                                 np.asarray(columns["length"]), y, dataset, source="human",
+                                 teacher={"converted_from": f"imitation:{source}"})
+    prefs.validate(dataset)
+    return prefs
+
+
+def _locate(dataset: TrajectoryDataset, index: dict[bytes, list[int]], obs: np.ndarray,
+            acts: np.ndarray) -> int | None:
+    """Global index where the dataset holds these observations (T+1 or T rows) and actions."""
+    steps = len(acts)
+    key = np.round(obs[0].astype(np.float32), 4).tobytes()
+    for g in index.get(key, []):
+        pos = int(np.searchsorted(dataset.offsets, g, side="right") - 1)
+        if g + steps > dataset.offsets[pos + 1]:
+            continue
+        if np.allclose(dataset.observations[g:g + steps], obs[:steps], atol=1e-5) and \
+                np.allclose(dataset.actions[g:g + steps], acts, atol=1e-5):
+            return g
+    return None

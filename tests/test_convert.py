@@ -61,3 +61,71 @@ def test_malicious_pickle_is_refused():
 
     with pytest.raises(OPPOError, match="refusing to unpickle"):
         safe_unpickle(pickle.dumps(Evil()))
+
+
+def _imitation_pickle(path, dataset, pairs, preferences):
+    """A pickle laid out as imitation's PreferenceDataset.save writes it."""
+    import sys
+    import types as pytypes
+
+    mods = {}
+    for name in ("imitation", "imitation.data", "imitation.data.types", "imitation.algorithms",
+                 "imitation.algorithms.preference_comparisons"):
+        mods[name] = pytypes.ModuleType(name)
+
+    class TrajectoryWithRew:
+        pass
+
+    class PreferenceDataset:
+        pass
+
+    TrajectoryWithRew.__module__ = "imitation.data.types"
+    PreferenceDataset.__module__ = "imitation.algorithms.preference_comparisons"
+    TrajectoryWithRew.__qualname__ = "TrajectoryWithRew"
+    PreferenceDataset.__qualname__ = "PreferenceDataset"
+    mods["imitation.data.types"].TrajectoryWithRew = TrajectoryWithRew
+    mods["imitation.algorithms.preference_comparisons"].PreferenceDataset = PreferenceDataset
+    saved = {k: sys.modules.get(k) for k in mods}
+    sys.modules.update(mods)
+    try:
+        def fragment(pos, start, n):
+            f = TrajectoryWithRew()
+            lo = dataset.offsets[pos] + start
+            f.obs = dataset.observations[lo:lo + n + 1].astype(np.float64)
+            f.acts = dataset.actions[lo:lo + n]
+            f.rews = dataset.rewards[lo:lo + n]
+            f.infos, f.terminal = None, False
+            return f
+        ds = PreferenceDataset()
+        ds.fragments1 = [fragment(*p[0]) for p in pairs]
+        ds.fragments2 = [fragment(*p[1]) for p in pairs]
+        ds.preferences = np.asarray(preferences, dtype=np.float32)
+        ds.max_size = None
+        path.write_bytes(pickle.dumps(ds))
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                sys.modules.pop(k)
+            else:
+                sys.modules[k] = v
+
+
+def test_imitation_preference_dataset(dataset, tmp_path):
+    from oppo_sb.convert import from_imitation
+    _imitation_pickle(tmp_path / "prefs.pkl", dataset,
+                      [((1, 4, 6), (3, 0, 6)), ((7, 20, 6), (2, 33, 6))], [1.0, 0.0])
+    prefs = from_imitation(dataset, tmp_path / "prefs.pkl")
+    assert prefs["episode_id_i"].tolist() == [1, 7] and prefs["start_i"].tolist() == [4, 20]
+    assert prefs["episode_id_j"].tolist() == [3, 2] and prefs["start_j"].tolist() == [0, 33]
+    assert prefs["length"].tolist() == [6, 6]
+    assert prefs["y"].tolist() == [0.0, 1.0]  # imitation: P(fragment 1 preferred)
+
+
+def test_imitation_fragment_from_another_dataset(dataset, tmp_path):
+    from oppo_sb.convert import from_imitation
+    _imitation_pickle(tmp_path / "prefs.pkl", dataset, [((1, 4, 6), (3, 0, 6))], [1.0])
+    other = type(dataset)([o + 1.0 for o in np.split(dataset.observations,
+                                                     dataset.offsets[1:-1])],
+                          np.split(dataset.actions, dataset.offsets[1:-1]))
+    with pytest.raises(OPPOError, match="pair 0: fragment i matches no segment"):
+        from_imitation(other, tmp_path / "prefs.pkl")

@@ -148,3 +148,11 @@ def test_usage_errors_from_the_script_are_one_line(args, message):
     assert out.returncode == 2
     assert out.stderr.startswith("error: ") and message in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
+
+
+def test_convert_needs_a_length_for_index_labels(tmp_path, store):
+    np.savez(tmp_path / "l.npz", indices_1=np.array([0]), indices_2=np.array([1]),
+             human_label=np.array([1]))
+    out = runner.invoke(app, ["convert", str(tmp_path / "l.npz"), "-d",
+                              "minari:pointgoal-medium", "-o", str(tmp_path / "p")])
+    assert out.exit_code == 2 and "--length" in out.stderr
