@@ -177,13 +177,13 @@ def from_imitation(dataset: TrajectoryDataset, path: str | Path) -> PreferenceSe
             raise OPPOError(f"pair {k}: fragments differ in length {sorted(lengths)}; oppo-prefs "
                             "pairs compare segments of one length")
         for side, fragment in zip(("i", "j"), pair, strict=True):
-            g = _locate(dataset, index, np.asarray(fragment.obs), np.asarray(fragment.acts))
-            if g is None:
+            found = _locate(dataset, index, np.asarray(fragment.obs), np.asarray(fragment.acts))
+            if found is None:
                 raise OPPOError(f"pair {k}: fragment {side} matches no segment of the dataset; "
                                 "were the labels made on another dataset?")
-            pos = int(np.searchsorted(dataset.offsets, g, side="right") - 1)
+            pos = int(np.searchsorted(dataset.offsets, found, side="right") - 1)
             columns[f"episode_id_{side}"].append(int(dataset.episode_ids[pos]))
-            columns[f"start_{side}"].append(int(g - dataset.offsets[pos]))
+            columns[f"start_{side}"].append(int(found - dataset.offsets[pos]))
         columns["length"].append(lengths.pop())
     y = 1.0 - np.asarray(content.preferences, dtype=np.float64)
     prefs = PreferenceSet.create(columns["episode_id_i"], columns["start_i"],
