@@ -156,3 +156,14 @@ def test_convert_needs_a_length_for_index_labels(tmp_path, store):
     out = runner.invoke(app, ["convert", str(tmp_path / "l.npz"), "-d",
                               "minari:pointgoal-medium", "-o", str(tmp_path / "p")])
     assert out.exit_code == 2 and "--length" in out.stderr
+
+
+def test_periodic_evaluation_and_checkpoints(tmp_path):
+    out = invoke("train", "--steps", "20", "-o", tmp_path / "m.zip", "--eval-freq", "10",
+                 "--eval-episodes", "1", "--checkpoint-freq", "10", "--queries", "40",
+                 "--log-dir", tmp_path / "logs", *TINY)
+    assert out.exit_code == 0, out.output
+    assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == [
+        "m_10_steps.zip", "m_20_steps.zip"]
+    header = (tmp_path / "logs" / "progress.csv").read_text().splitlines()[0]
+    assert "eval/mean_reward" in header

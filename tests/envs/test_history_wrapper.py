@@ -60,3 +60,19 @@ def test_wrong_context_length_is_rejected(trained):
     obs, _ = env.reset(seed=0)
     with pytest.raises(OPPOError, match="use context_len=5"):
         trained.predict(obs)
+
+
+def test_works_in_gymnasium_sync_vector_env(trained):
+    make = lambda: HistoryWrapper(gym.make("oppo_sb/PointGoal-v0"),  # noqa: E731
+                                  context_len=TINY.context_len)
+    sync = gym.vector.SyncVectorEnv([make, make])
+    dummy = DummyVecEnv([make, make])
+    obs_sync, _ = sync.reset(seed=[3, 4])
+    dummy.seed(3)
+    obs_dummy = dummy.reset()
+    for _ in range(8):
+        a_sync, _ = trained.predict(obs_sync)
+        a_dummy, _ = trained.predict(obs_dummy)
+        assert np.array_equal(a_sync, a_dummy)
+        obs_sync, *_ = sync.step(a_sync)
+        obs_dummy, *_ = dummy.step(a_dummy)
