@@ -102,7 +102,8 @@ class TrajectoryDataset:
             -np.inf, np.inf, (obs_dim,), np.float32)
         self.action_space = action_space or gym.spaces.Box(
             self.actions.min(0), self.actions.max(0), (act_dim,), np.float32)
-        self._index = {int(e): k for k, e in enumerate(self.episode_ids)}
+        self._id_order = np.argsort(self.episode_ids)
+        self._sorted_ids = self.episode_ids[self._id_order]
 
     @classmethod
     def from_minari(cls, dataset: Any) -> TrajectoryDataset:
@@ -146,10 +147,16 @@ class TrajectoryDataset:
 
     def position(self, episode_id: int) -> int:
         """Positional index of a stable episode id."""
-        try:
-            return self._index[int(episode_id)]
-        except KeyError:
-            raise OPPOError(f"episode id {episode_id} is not in the dataset") from None
+        positions, found = self.lookup(np.array([episode_id]))
+        if not found[0]:
+            raise OPPOError(f"episode id {episode_id} is not in the dataset")
+        return int(positions[0])
+
+    def lookup(self, episode_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Positional indices of stable episode ids, and which of the ids exist."""
+        ids = np.asarray(episode_ids, dtype=np.int64)
+        slot = np.clip(np.searchsorted(self._sorted_ids, ids), 0, len(self._sorted_ids) - 1)
+        return self._id_order[slot], self._sorted_ids[slot] == ids
 
     def episode_returns(self) -> np.ndarray:
         if self.rewards is None:

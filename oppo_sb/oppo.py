@@ -346,9 +346,8 @@ class OPPO:
         width = int(prefs["length"].max())
         lengths = prefs["length"][rows]
         return tuple(  # type: ignore[return-value]
-            self._to_torch(data.gather(
-                np.array([data.position(e) for e in prefs[f"episode_id_{side}"][rows]]),
-                prefs[f"start_{side}"][rows], lengths, width))
+            self._to_torch(data.gather(data.lookup(prefs[f"episode_id_{side}"][rows])[0],
+                                       prefs[f"start_{side}"][rows], lengths, width))
             for side in ("i", "j"))
 
     def _record_progress(self, val_prefs: PreferenceSet | None, data: TrajectoryDataset,

@@ -121,17 +121,14 @@ class PreferenceSet:
                 raise OPPOError(f"the preference set expects {key.removeprefix('dataset_')} = "
                                 f"{meta[key]} but the dataset has {actual}; it was made for "
                                 "another version of the dataset")
-        known = dataset.episode_ids
-        order = np.argsort(known)
         for side in ("i", "j"):
             ids = self.pairs[f"episode_id_{side}"]
-            slot = np.clip(np.searchsorted(known[order], ids), 0, len(known) - 1)
-            found = known[order][slot] == ids
+            positions, found = dataset.lookup(ids)
             if not found.all():
                 row = int(np.argmax(~found))
                 raise OPPOError(f"preference row {row}: episode_id_{side}={ids[row]} is not in "
                                 f"the dataset ({self._describe(row)})")
-            ep_len = dataset.lengths[order[slot]]
+            ep_len = dataset.lengths[positions]
             over = self.pairs[f"start_{side}"] + self.pairs["length"] > ep_len
             if over.any():
                 row = int(np.argmax(over))
