@@ -215,6 +215,9 @@ def train(
                       "their true return.")
         prefs = scripted_preferences(data, queries, length, seed=seed)
     if resume is not None:
+        if config is not None or any(v is not None for v in config_fields.values()):
+            raise OPPOError("--resume continues with the model file's own config; drop "
+                            "--config and the config options")
         model = OPPO.load(resume, device=device)
         remaining = max(total - model.num_timesteps, 0)
         console.print(f"Resuming {resume} at step {model.num_timesteps}; {remaining} to go.")

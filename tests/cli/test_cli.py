@@ -72,6 +72,8 @@ def test_end_to_end_build_label_train_evaluate(store):
                      "--eval-episodes", "1")
     assert resumed.exit_code == 0, resumed.output
     assert OPPO.load(store / "m2.zip").num_timesteps == 30
+    clash = invoke("train", "--resume", store / "m.zip", "--z-dim", "8", "-o", store / "m3.zip")
+    assert clash.exit_code == 2 and "model file's own config" in clash.stderr
 
 
 def test_train_without_preferences_says_it_is_scripted(tmp_path):
