@@ -86,3 +86,20 @@ def test_random_data_is_seeded(tmp_path, monkeypatch):
     b = Builder("pointgoal", TINY_BUDGET, seed=3, workdir=tmp_path / "w").build(["random"])
     ea, eb = next(a["random"].iterate_episodes()), next(b["random"].iterate_episodes())
     assert np.array_equal(ea.actions, eb.actions)
+
+
+def test_expert_and_medium_expert_with_a_larger_budget(built, tmp_path, monkeypatch):
+    from dataclasses import replace
+    _, _, _, root = built
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "store"))
+    budget = replace(TINY_BUDGET, expert_train_steps=300, expert_steps=200)
+    out = Builder("pointgoal", budget, seed=0, workdir=root / "work").build(
+        ["medium", "expert", "medium-expert"])
+    assert out["medium-expert"].total_steps == (out["medium"].total_steps
+                                               + out["expert"].total_steps)
+    assert "expert_evaluation_return" in out["expert"].storage.metadata["description"]
+
+
+def test_expert_data_needs_an_expert_budget(tmp_path):
+    with pytest.raises(OPPOError, match="expert_train_steps > 0"):
+        Builder("pointgoal", TINY_BUDGET, workdir=tmp_path).build(["expert"])
