@@ -100,24 +100,16 @@ def make_env(env_id: str) -> gym.Env[Any, Any]:
 def rollouts(env: gym.Env[Any, Any], act: Callable[[np.ndarray], np.ndarray], seed: int,
              steps: int = 0, episodes: int = 0) -> list[dict[str, np.ndarray]]:
     """Complete episodes, until they total ``steps`` steps and number ``episodes``."""
-    out: list[dict[str, np.ndarray]] = []
+    recorder = EpisodeRecorder(env)
     total = 0
-    while total < steps or len(out) < episodes:
-        obs, _ = env.reset(seed=seed + len(out))
-        cur: dict[str, list[Any]] = {"observations": [obs], "actions": [], "rewards": [],
-                                     "terminations": []}
+    while total < steps or len(recorder.episodes) < episodes:
+        obs, _ = recorder.reset(seed=seed + len(recorder.episodes))
         done = False
         while not done:
-            action = act(obs)
-            obs, reward, terminated, truncated, _ = env.step(action)
-            cur["observations"].append(obs)
-            cur["actions"].append(np.asarray(action, np.float32))
-            cur["rewards"].append(float(reward))
-            cur["terminations"].append(bool(terminated))
+            obs, _, terminated, truncated, _ = recorder.step(act(obs))
             done = terminated or truncated
-        out.append({key: np.asarray(v) for key, v in cur.items()})
-        total += len(cur["actions"])
-    return out
+        total += len(recorder.episodes[-1]["actions"])
+    return recorder.episodes
 
 
 def _save_episodes(path: Path, episodes: Sequence[dict[str, np.ndarray]]) -> None:
