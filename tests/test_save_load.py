@@ -89,16 +89,19 @@ def test_truncated_file_is_rejected(trained, tmp_path):
         OPPO.load(path)
 
 
-def test_tampered_weights_are_rejected(trained, tmp_path):
-    path = trained.save(tmp_path / "m.zip")
+def _rewrite_entry(path, name, change):
+    """Rewrite one entry of a model zip through ``change(bytes) -> bytes`` (valid CRCs)."""
     with zipfile.ZipFile(path) as zf:
         entries = {n: zf.read(n) for n in zf.namelist()}
-    blob = bytearray(entries["weights.safetensors"])
-    blob[10:20] = b"\xff" * 10
-    entries["weights.safetensors"] = bytes(blob)
+    entries[name] = change(entries[name])
     with zipfile.ZipFile(path, "w") as zf:
-        for name, data in entries.items():
-            zf.writestr(name, data)
+        for entry, data in entries.items():
+            zf.writestr(entry, data)
+
+
+def test_tampered_weights_are_rejected(trained, tmp_path):
+    path = trained.save(tmp_path / "m.zip")
+    _rewrite_entry(path, "weights.safetensors", lambda b: b[:10] + b"\xff" * 10 + b[20:])
     with pytest.raises(OPPOError, match="corrupt weights"):
         OPPO.load(path)
 
@@ -114,12 +117,8 @@ def test_flipped_bytes_fail_the_crc(trained, tmp_path):
 
 def test_unknown_format_version_is_rejected(trained, tmp_path):
     path = trained.save(tmp_path / "m.zip")
-    with zipfile.ZipFile(path) as zf:
-        entries = {n: zf.read(n) for n in zf.namelist()}
-    entries["data"] = json.dumps({**json.loads(entries["data"]), "format_version": 99}).encode()
-    with zipfile.ZipFile(path, "w") as zf:
-        for name, data in entries.items():
-            zf.writestr(name, data)
+    _rewrite_entry(path, "data", lambda b: json.dumps({**json.loads(b),
+                                                       "format_version": 99}).encode())
     with pytest.raises(OPPOError, match="format version 99"):
         OPPO.load(path)
 
