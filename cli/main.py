@@ -351,6 +351,60 @@ def convert(
     console.print(f"Wrote {len(prefs)} pairs from {source} to {path}.")
 
 
+@app.command()
+@friendly
+def relabel(
+    dataset: str = typer.Argument(..., help="Minari id (minari:<id> or alias) to relabel."),
+    preferences: Path = typer.Option(None, "--preferences", "-p", help="Train a reward model "
+                                     "on this oppo-prefs set."),
+    reward_model: Path = typer.Option(None, "--reward-model", "-m", help="Use this trained "
+                                      "reward model instead of training one."),
+    output_id: str = typer.Option(None, "--output-id", help="Id of the new dataset (default: "
+                                  "<namespace>/<name>-rpsi-v0)."),
+    save_model: Path = typer.Option(Path("reward_model.zip"), help="Where a trained reward "
+                                    "model is saved."),
+    steps: int = typer.Option(3000, help="Gradient steps of the reward model."),
+    batch_size: int = typer.Option(256, help="Preference pairs per step."),
+    hidden: str = typer.Option("256,256,256", help="Hidden layer widths."),
+    learning_rate: float = typer.Option(3e-4, help="Adam learning rate."),
+    scale: str = typer.Option("minmax", help="minmax ([0, 1]), standard or none."),
+    seed: int = typer.Option(0, help="Seed of the weights and batches."),
+    device: str = typer.Option("auto", help="cpu, cuda or auto."),
+) -> None:
+    """Two-step baseline: learn a Bradley-Terry reward from preferences and write a copy of
+    the dataset whose rewards are the learned ones, for any offline RL library."""
+    from oppo_sb.data import TrajectoryDataset, load_minari
+    from oppo_sb.reward import RewardModel
+
+    if (preferences is None) == (reward_model is None):
+        raise OPPOError("give either --preferences (train a reward model) or --reward-model "
+                        "(use a trained one)")
+    source = load_minari(dataset)
+    if reward_model is not None:
+        model = RewardModel.load(reward_model, device=device)
+    else:
+        try:
+            widths = [int(h) for h in hidden.split(",")]
+        except ValueError:
+            raise OPPOError(f"--hidden must be comma-separated integers, got {hidden!r}") from None
+        data = TrajectoryDataset.from_minari(source)
+        model = RewardModel.for_dataset(data, hidden=widths, seed=seed, device=device)
+        metrics = model.fit(data, preferences, steps=steps, batch_size=batch_size,
+                            learning_rate=learning_rate,
+                            progress=lambda step, m: console.print(
+                                f"step {step}: loss {m['loss']:.3f}, batch accuracy "
+                                f"{m['accuracy']:.1%}"))
+        console.print("label accuracy: " + ", ".join(
+            f"{k.removesuffix('_accuracy')} {v:.1%}" for k, v in metrics.items()
+            if k.endswith("accuracy")))
+        console.print(f"Saved the reward model to {model.save(save_model)}")
+    out = model.relabel(source, output_id, scale=scale)
+    rewards = np.concatenate([e.rewards for e in out.iterate_episodes()])
+    console.print(f"Wrote {out.id}: {out.total_episodes} episodes, {out.total_steps} steps, "
+                  f"learned reward {rewards.mean():.3f} +- {rewards.std():.3f} "
+                  f"(scale={scale}).")
+
+
 # -------------------------------------------------------------------------------- datasets
 @datasets_app.command("list")
 @friendly

@@ -215,7 +215,7 @@ class OPPO:
             self.env_id = data.env_spec.id
             if self.env is None:
                 self._env_spec = data.env_spec
-        train_prefs, val_prefs = self._split_preferences(prefs)
+        train_prefs, val_prefs = prefs.train_val_split(self.config.pref_val_fraction, self.seed)
         if reset_num_timesteps:
             self.num_timesteps = 0
         if not self._custom_logger:
@@ -266,23 +266,6 @@ class OPPO:
         if longest_segment > self.config.max_segment_len:
             raise OPPOError(f"preference segments of {longest_segment} steps exceed "
                             f"max_segment_len={self.config.max_segment_len}; raise it")
-
-    def _split_preferences(self, prefs: PreferenceSet
-                           ) -> tuple[PreferenceSet, PreferenceSet | None]:
-        held_out = prefs.split_mask()
-        if held_out is None:
-            n_val = int(len(prefs) * self.config.pref_val_fraction)
-            if n_val == 0:
-                return prefs, None
-            held_out = np.zeros(len(prefs), bool)
-            # Seeded apart from the sampling stream, so a resumed run holds out the same rows.
-            order = np.random.default_rng(self.seed).permutation(len(prefs))
-            held_out[order[:n_val]] = True
-        if held_out.all():
-            raise OPPOError("every preference row is marked held-out by its split column; "
-                            "mark some rows as train")
-        val = prefs.subset(held_out) if held_out.any() else None
-        return prefs.subset(~held_out), val
 
     def train_step(self, data: TrajectoryDataset, prefs: PreferenceSet) -> dict[str, float]:
         """One iteration of Algorithm 1 on a sampled window batch and preference batch."""

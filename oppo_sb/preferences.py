@@ -141,6 +141,24 @@ class PreferenceSet:
             return None
         return np.isin(np.char.lower(self.pairs["split"]), HELD_OUT_SPLITS)
 
+    def train_val_split(self, val_fraction: float, seed: int
+                        ) -> tuple[PreferenceSet, PreferenceSet | None]:
+        """(train, held-out): the ``split`` column's rows if it exists, else a seeded random
+        ``val_fraction`` of the rows (None when that is no row)."""
+        held_out = self.split_mask()
+        if held_out is None:
+            n_val = int(len(self) * val_fraction)
+            if n_val == 0:
+                return self, None
+            held_out = np.zeros(len(self), bool)
+            # Seeded apart from any sampling stream, so a resumed run holds out the same rows.
+            held_out[np.random.default_rng(seed).permutation(len(self))[:n_val]] = True
+        if held_out.all():
+            raise OPPOError("every preference row is marked held-out by its split column; "
+                            "mark some rows as train")
+        val = self.subset(held_out) if held_out.any() else None
+        return self.subset(~held_out), val
+
     def subset(self, rows: np.ndarray) -> PreferenceSet:
         return PreferenceSet({k: v[rows] for k, v in self.pairs.items()}, dict(self.metadata))
 

@@ -25,6 +25,8 @@ from oppo_sb.errors import OPPOError
 
 FORMAT_VERSION = 1
 ENTRIES = ("data", "weights.safetensors", "optimizer.safetensors")
+KINDS = {"oppo": "OPPO.load", "reward_model": "RewardModel.load"}
+"""What a file holds (the ``kind`` field of ``data``) -> the call that reads it."""
 
 
 def model_path(path: str | os.PathLike[str]) -> Path:
@@ -34,10 +36,12 @@ def model_path(path: str | os.PathLike[str]) -> Path:
 
 
 def write_model(path: str | os.PathLike[str], data: dict[str, Any],
-                weights: dict[str, torch.Tensor], optimizer: dict[str, torch.Tensor]) -> Path:
+                weights: dict[str, torch.Tensor], optimizer: dict[str, torch.Tensor],
+                kind: str = "oppo") -> Path:
     target = model_path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
-    payload = {"data": json.dumps({"format_version": FORMAT_VERSION, **data}, indent=2).encode(),
+    header = {"format_version": FORMAT_VERSION, "kind": kind, **data}
+    payload = {"data": json.dumps(header, indent=2).encode(),
                "weights.safetensors": save_tensors(_contiguous(weights)),
                "optimizer.safetensors": save_tensors(_contiguous(optimizer))}
     fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
@@ -52,8 +56,8 @@ def write_model(path: str | os.PathLike[str], data: dict[str, Any],
     return target
 
 
-def read_model(path: str | os.PathLike[str]) -> tuple[dict[str, Any], dict[str, torch.Tensor],
-                                                      dict[str, torch.Tensor]]:
+def read_model(path: str | os.PathLike[str], kind: str = "oppo"
+               ) -> tuple[dict[str, Any], dict[str, torch.Tensor], dict[str, torch.Tensor]]:
     source = Path(path)
     if not source.exists() and model_path(source).exists():
         source = model_path(source)
@@ -78,6 +82,11 @@ def read_model(path: str | os.PathLike[str]) -> tuple[dict[str, Any], dict[str, 
     if version != FORMAT_VERSION:
         raise OPPOError(f"{source} uses model format version {version!r}; this oppo-sb reads "
                         f"version {FORMAT_VERSION}: load it with the oppo-sb that wrote it")
+    found = data.get("kind", "oppo")
+    if found != kind:
+        reader = KINDS.get(found)
+        hint = f"; read it with {reader}" if reader else ""
+        raise OPPOError(f"{source} holds a {found!r} model, not {kind!r}{hint}")
     try:
         weights = load_tensors(blobs["weights.safetensors"])
         optimizer = load_tensors(blobs["optimizer.safetensors"])

@@ -23,7 +23,7 @@ def invoke(*args):
 
 def test_help_lists_every_command_and_config_field():
     out = invoke("--help").output
-    for command in ("train", "evaluate", "label", "inspect", "datasets"):
+    for command in ("train", "evaluate", "label", "inspect", "datasets", "relabel"):
         assert command in out
     train_help = invoke("train", "--help").output
     for flag in ("--z-dim", "--alpha", "--warmup-steps", "--resume", "--log-dir"):
@@ -121,6 +121,25 @@ def test_label_writes_a_valid_set(tmp_path, store):
     from oppo_sb.preferences import PreferenceSet
     prefs = PreferenceSet.load(tmp_path / "p.zip")
     assert len(prefs) == 30 and np.all(prefs["length"] == 4)
+
+
+def test_relabel_trains_a_reward_model_then_reuses_it(tmp_path, store):
+    out = invoke("relabel", "minari:pointgoal-medium", "-p", store / "prefs", "--steps", "50",
+                 "--hidden", "16,16", "--save-model", tmp_path / "r.zip")
+    assert out.exit_code == 0, out.output
+    assert "oppo-sb/pointgoal/medium-rpsi-v0" in out.output and "accuracy" in out.output
+    again = invoke("relabel", "minari:pointgoal-medium", "-m", tmp_path / "r.zip",
+                   "--output-id", "oppo-sb/pointgoal/medium-rpsi2-v0", "--scale", "none")
+    assert again.exit_code == 0, again.output
+    import minari
+    first, second = (minari.load_dataset(f"oppo-sb/pointgoal/medium-{n}-v0")
+                     for n in ("rpsi", "rpsi2"))
+    r1, r2 = (np.concatenate([e.rewards for e in d.iterate_episodes()]) for d in (first, second))
+    assert r1.min() == pytest.approx(0, abs=1e-6) and r1.max() == pytest.approx(1, abs=1e-6)
+    np.testing.assert_allclose((r2 - r2.min()) / (r2.max() - r2.min()), r1, atol=1e-5)
+    both = runner.invoke(app, ["relabel", "minari:pointgoal-medium", "-p", str(store / "prefs"),
+                               "-m", str(tmp_path / "r.zip")])
+    assert both.exit_code == 2 and "either --preferences" in both.stderr
 
 
 def test_convert_a_preference_transformer_folder(tmp_path, store):
