@@ -12,6 +12,7 @@ import json
 import os
 import tempfile
 import zipfile
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -71,7 +72,7 @@ def read_model(path: str | os.PathLike[str], kind: str = "oppo"
                 raise OPPOError(f"{source} is not an oppo-sb model file (missing "
                                 f"{', '.join(missing)})")
             blobs = {e: zf.read(e) for e in ENTRIES}  # checks each entry's CRC
-    except (zipfile.BadZipFile, EOFError, OSError) as exc:
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError) as exc:
         raise OPPOError(f"{source} is corrupt or truncated ({exc}); re-save or re-download "
                         "the model") from None
     try:

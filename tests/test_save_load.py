@@ -106,12 +106,13 @@ def test_tampered_weights_are_rejected(trained, tmp_path):
         OPPO.load(path)
 
 
-def test_flipped_bytes_fail_the_crc(trained, tmp_path):
+@pytest.mark.parametrize("where", [0.02, 0.1, 0.5, 0.9])
+def test_flipped_bytes_fail_cleanly(trained, tmp_path, where):
     path = trained.save(tmp_path / "m.zip")
     raw = bytearray(path.read_bytes())
-    raw[200] ^= 0xFF
+    raw[int(len(raw) * where)] ^= 0xFF
     path.write_bytes(bytes(raw))
-    with pytest.raises(OPPOError, match="corrupt"):
+    with pytest.raises(OPPOError, match="corrupt|damaged|not an oppo-sb"):
         OPPO.load(path)
 
 
