@@ -119,25 +119,18 @@ def _dataset(spec: str) -> Any:
 
 
 def _make_vec_env(env_id: str, n_envs: int) -> Any:
-    import gymnasium as gym
-    from stable_baselines3.common.monitor import Monitor
-    from stable_baselines3.common.vec_env import DummyVecEnv
-
     import oppo_sb.envs  # noqa: F401  (registers the toy env)
-    from oppo_sb.envs.build import make_env
+    from oppo_sb.envs.evaluation import make_vec_env
 
-    make_env(env_id).close()  # a clear error if the env is missing
-    return DummyVecEnv([lambda: Monitor(gym.make(env_id))] * n_envs)
+    return make_vec_env(env_id, n_envs)
 
 
 def _evaluate(model: Any, env_id: str, episodes: int, seed: int) -> tuple[float, float]:
-    from stable_baselines3.common.evaluation import evaluate_policy
+    import oppo_sb.envs  # noqa: F401
+    from oppo_sb.envs.evaluation import evaluate_returns
 
-    venv = _make_vec_env(env_id, min(episodes, 4))
-    venv.seed(seed)
-    returns, _ = evaluate_policy(model, venv, n_eval_episodes=episodes,
-                                 return_episode_rewards=True)
-    return float(np.mean(returns)), float(np.std(returns))
+    returns = evaluate_returns(model, env_id, episodes, seed)
+    return float(returns.mean()), float(returns.std())
 
 
 def _score_line(label: str, mean: float, std: float | None,
@@ -487,50 +480,21 @@ def inspect_model(
     spec = dataset or model.dataset_id
     if spec is None:
         return
-    data = _dataset(spec)
-    index = data.window_index(np.random.default_rng(seed), segments, model.config.context_len)
-    z = model.encode(data.gather(*index, model.config.context_len))
-    returns = data.segment_returns(*index) if data.rewards is not None else np.zeros(len(z))
-    distance = np.linalg.norm(z - model.z_star.detach().numpy(), axis=1)
-    mean_dist = np.linalg.norm(z[:, None] - z[None], axis=-1).mean(1)
-    z_star_mean = float(distance.mean())
-    q = np.quantile(distance, [0, 0.25, 0.5, 0.75, 1])
-    rank = float((mean_dist < z_star_mean).mean() * 100)
+    from oppo_sb.analysis import plot_z_space, z_space
+
+    space = z_space(model, _dataset(spec), segments, seed)
+    q = np.quantile(space.distance, [0, 0.25, 0.5, 0.75, 1])
     stats = Table("min", "25%", "median", "75%", "max", "z* percentile",
                   title=f"distance from z* to {segments} dataset windows")
-    stats.add_row(*(f"{v:.3f}" for v in q), f"{rank:.0f}")
+    stats.add_row(*(f"{v:.3f}" for v in q), f"{space.percentile:.0f}")
     console.print(stats)
     console.print("z* percentile: share of windows whose mean distance to the other windows "
                   "is below z*'s (low: z* is central, high: z* lies outside the data).")
-    near = distance <= np.quantile(distance, 0.1)
-    console.print(f"mean window return: nearest 10% to z* {returns[near].mean():.2f}, all "
-                  f"{returns.mean():.2f}")
+    console.print(f"mean window return: nearest 10% to z* {space.near_return():.2f}, all "
+                  f"{space.returns.mean():.2f}")
     if plot is not None:
-        _plot_pca(z, model.z_star.detach().numpy(), returns, plot)
+        plot_z_space(space, plot)
         console.print(f"saved {plot}")
-
-
-def _plot_pca(z: np.ndarray, z_star: np.ndarray, returns: np.ndarray, path: Path) -> None:
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        raise OPPOError("--plot needs matplotlib: pip install 'oppo-sb[plot]'") from None
-    centre = z.mean(0)
-    _, _, vt = np.linalg.svd(z - centre, full_matrices=False)
-    xy, star = (z - centre) @ vt[:2].T, (z_star - centre) @ vt[:2].T
-    fig, ax = plt.subplots(figsize=(6, 5))
-    points = ax.scatter(xy[:, 0], xy[:, 1], c=returns, s=8, cmap="viridis")
-    ax.scatter(star[0], star[1], marker="*", s=300, c="red", edgecolors="black", label="z*")
-    fig.colorbar(points, label="window return")
-    ax.set_xlabel("PC 1")
-    ax.set_ylabel("PC 2")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def main() -> None:

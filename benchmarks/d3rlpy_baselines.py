@@ -1,0 +1,121 @@
+"""Train and evaluate one d3rlpy baseline on a Minari dataset; print one JSON line.
+
+Runs inside the d3rlpy environment (.venv-d3rlpy, made by benchmarks/minari_consumers.sh),
+which pins its own gymnasium; benchmarks/harness.py calls it. Hyperparameters follow
+d3rlpy's MuJoCo reproduction settings; DT takes the network sizes it is given so that it
+matches OPPO's policy.
+
+    .venv-d3rlpy/bin/python benchmarks/d3rlpy_baselines.py iql oppo-sb/hopper/medium-v0 \
+        --seed 0 --steps 5000 --episodes 10
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+import warnings
+from typing import Any
+
+import numpy as np
+
+
+def build(algo: str, args: argparse.Namespace) -> Any:
+    import d3rlpy
+    from d3rlpy.models.encoders import VectorEncoderFactory
+    from d3rlpy.optimizers import AdamWFactory, CosineAnnealingLRFactory
+    from d3rlpy.preprocessing import (
+        MultiplyRewardScaler,
+        ReturnBasedRewardScaler,
+        StandardObservationScaler,
+    )
+
+    obs = StandardObservationScaler()
+    if algo == "iql":
+        return d3rlpy.algos.IQLConfig(
+            actor_learning_rate=3e-4, critic_learning_rate=3e-4, batch_size=256,
+            weight_temp=3.0, max_weight=100.0, expectile=0.7, observation_scaler=obs,
+            reward_scaler=ReturnBasedRewardScaler(multiplier=1000.0),
+            actor_optim_factory=d3rlpy.optimizers.AdamFactory(
+                lr_scheduler_factory=CosineAnnealingLRFactory(T_max=args.steps)),
+        ).create(device="cpu:0")
+    if algo == "bc":
+        return d3rlpy.algos.BCConfig(batch_size=100, learning_rate=1e-3,
+                                     observation_scaler=obs).create(device="cpu:0")
+    if algo == "dt":
+        return d3rlpy.algos.DecisionTransformerConfig(
+            batch_size=64, learning_rate=1e-4, context_size=args.context_len,
+            num_heads=1, num_layers=args.n_layer, max_timestep=1000,
+            encoder_factory=VectorEncoderFactory([args.embed_dim], exclude_last_activation=True),
+            optim_factory=AdamWFactory(weight_decay=1e-4, clip_grad_norm=0.25),
+            observation_scaler=obs, reward_scaler=MultiplyRewardScaler(0.001),
+            position_encoding_type=d3rlpy.PositionEncodingType.GLOBAL,
+        ).create(device="cpu:0")
+    raise SystemExit(f"unknown algorithm {algo!r}")
+
+
+def rollout_returns(policy: Any, env: Any, episodes: int, seed: int, stateful: bool
+                    ) -> list[float]:
+    returns = []
+    for k in range(episodes):
+        obs, _ = env.reset(seed=seed + k)
+        if stateful:
+            policy.reset()
+        reward, total, done = 0.0, 0.0, False
+        while not done:
+            if stateful:
+                action = policy.predict(obs, reward)
+            else:
+                action = policy.predict(np.asarray(obs, np.float32)[None])[0]
+            obs, reward, terminated, truncated, _ = env.step(action)
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    return returns
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("algo", choices=("iql", "bc", "dt"))
+    parser.add_argument("dataset")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--steps", type=int, default=5000)
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--eval-seed", type=int, default=1000)
+    parser.add_argument("--context-len", type=int, default=20)
+    parser.add_argument("--n-layer", type=int, default=3)
+    parser.add_argument("--embed-dim", type=int, default=128)
+    parser.add_argument("--target-return", type=float, default=None,
+                        help="DT's return-to-go at the start (default: the dataset's best "
+                             "episode return)")
+    args = parser.parse_args()
+
+    warnings.filterwarnings("ignore")
+    import d3rlpy
+    import gymnasium as gym
+    from d3rlpy.datasets import get_minari
+
+    d3rlpy.seed(args.seed)
+    dataset, env = get_minari(args.dataset)
+    env = gym.make(env.spec.id)  # a fresh env, no render mode
+    algo = build(args.algo, args)
+    started = time.perf_counter()
+    common = {"n_steps": args.steps, "n_steps_per_epoch": args.steps, "show_progress": False,
+              "logger_adapter": d3rlpy.logging.NoopAdapterFactory(), "save_interval": 10**9}
+    algo.fit(dataset, **common)
+    wall = time.perf_counter() - started
+    target = None
+    if args.algo == "dt":
+        target = args.target_return
+        if target is None:
+            target = max(float(np.sum(e.rewards)) for e in dataset.episodes)
+        returns = rollout_returns(algo.as_stateful_wrapper(target_return=target), env,
+                                  args.episodes, args.eval_seed, stateful=True)
+    else:
+        returns = rollout_returns(algo, env, args.episodes, args.eval_seed, stateful=False)
+    print(json.dumps({"returns": returns, "train_wall_s": wall, "target_return": target,
+                      "d3rlpy": d3rlpy.__version__}))
+
+
+if __name__ == "__main__":
+    main()

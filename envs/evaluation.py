@@ -1,0 +1,33 @@
+"""Evaluate any SB3-style predictor on a gymnasium env id with SB3's own ``evaluate_policy``."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+
+def make_vec_env(env_id: str, n_envs: int) -> Any:
+    """``n_envs`` Monitor-wrapped copies of ``env_id`` in a DummyVecEnv (a clear one-line
+    error when the env is not installed)."""
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from oppo_sb.envs.build import make_env
+
+    make_env(env_id).close()
+    return DummyVecEnv([lambda: Monitor(gym.make(env_id))] * n_envs)
+
+
+def evaluate_returns(model: Any, env_id: str, episodes: int, seed: int,
+                     n_envs: int = 4) -> np.ndarray:
+    """Return of each of ``episodes`` episodes (deterministic actions, seeded envs)."""
+    venv = make_vec_env(env_id, min(episodes, n_envs))
+    venv.seed(seed)
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    returns, _ = evaluate_policy(model, venv, n_eval_episodes=episodes,
+                                 return_episode_rewards=True)
+    venv.close()
+    return np.asarray(returns, dtype=np.float64)

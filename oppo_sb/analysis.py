@@ -1,0 +1,70 @@
+"""Where z* sits among the embeddings of dataset segments (the paper's z-space picture)."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from oppo_sb.data import TrajectoryDataset
+from oppo_sb.errors import OPPOError
+
+
+@dataclass
+class ZSpace:
+    z: np.ndarray
+    """(N, z_dim) embeddings of N dataset windows."""
+    z_star: np.ndarray
+    returns: np.ndarray
+    """Each window's true return (zeros when the dataset has no rewards)."""
+    distance: np.ndarray
+    """Distance from z* to each window's embedding."""
+    percentile: float
+    """Share (in %) of windows whose mean distance to the other windows is below z*'s mean
+    distance to them: low means z* is central among the data, high that it lies outside."""
+
+    def near_return(self, fraction: float = 0.1) -> float:
+        """Mean return of the windows nearest to z* (the closest ``fraction`` of them)."""
+        near = self.distance <= np.quantile(self.distance, fraction)
+        return float(self.returns[near].mean())
+
+
+def z_space(model: Any, data: TrajectoryDataset, segments: int = 1000, seed: int = 0) -> ZSpace:
+    """Embed ``segments`` random windows of ``context_len`` steps and place z* among them."""
+    length = model.config.context_len
+    index = data.window_index(np.random.default_rng(seed), segments, length)
+    z = model.encode(data.gather(*index, length))
+    returns = data.segment_returns(*index) if data.rewards is not None else np.zeros(len(z))
+    z_star = model.z_star.detach().cpu().numpy()
+    distance = np.linalg.norm(z - z_star, axis=1)
+    mean_dist = np.linalg.norm(z[:, None] - z[None], axis=-1).mean(1)
+    percentile = float((mean_dist < distance.mean()).mean() * 100)
+    return ZSpace(z, z_star, returns, distance, percentile)
+
+
+def plot_z_space(space: ZSpace, path: str | os.PathLike[str], title: str | None = None) -> None:
+    """Save a PCA picture of the embeddings, coloured by return, with z* as a star (PNG)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise OPPOError("plotting needs matplotlib: pip install 'oppo-sb[plot]'") from None
+    centre = space.z.mean(0)
+    _, _, vt = np.linalg.svd(space.z - centre, full_matrices=False)
+    xy, star = (space.z - centre) @ vt[:2].T, (space.z_star - centre) @ vt[:2].T
+    fig, ax = plt.subplots(figsize=(6, 5))
+    points = ax.scatter(xy[:, 0], xy[:, 1], c=space.returns, s=8, cmap="viridis")
+    ax.scatter(star[0], star[1], marker="*", s=300, c="red", edgecolors="black", label="z*")
+    fig.colorbar(points, label="window return")
+    ax.set_xlabel("PC 1")
+    ax.set_ylabel("PC 2")
+    if title:
+        ax.set_title(title)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
