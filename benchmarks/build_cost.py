@@ -1,6 +1,6 @@
 """Time the local build of a task's medium and medium-replay datasets and describe them.
 
-    python benchmarks/build_cost.py hopper          # about half an hour on 2 CPU cores
+    python benchmarks/build_cost.py hopper
 
 Prints wall time, training steps to "medium", and per dataset its episodes, steps, return
 statistics and size on disk. Uses the local Minari store (MINARI_DATASETS_PATH).
@@ -26,11 +26,15 @@ def main() -> None:
     parser.add_argument("task", default="hopper", nargs="?")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--medium-steps", type=int, default=Budget.medium_steps)
+    parser.add_argument("--workdir", default=None, help="checkpoint folder (default: the "
+                        "builder's; an existing one resumes)")
     args = parser.parse_args()
     started = time.perf_counter()
+    def progress(message: str) -> None:
+        print(f"[{time.perf_counter() - started:7.0f}s] {message}", flush=True)
+
     builder = Builder(args.task, Budget(medium_steps=args.medium_steps), seed=args.seed,
-                      progress=lambda m: print(f"[{time.perf_counter() - started:7.0f}s] {m}",
-                                               flush=True))
+                      workdir=args.workdir, progress=progress)
     out = builder.build(["medium", "medium-replay"])
     elapsed = time.perf_counter() - started
     state = builder._state()

@@ -19,6 +19,7 @@ from rich.console import Console
 from rich.table import Table
 
 from oppo_sb.config import OPPOConfig
+from oppo_sb.envs.build import Budget
 from oppo_sb.errors import OPPOError
 
 app = typer.Typer(help="Offline Preference-guided Policy Optimization (OPPO) from the shell.",
@@ -356,8 +357,8 @@ def relabel(
                                   "<namespace>/<name>-rpsi-v0)."),
     save_model: Path = typer.Option(Path("reward_model.zip"), help="Where a trained reward "
                                     "model is saved."),
-    steps: int = typer.Option(3000, help="Gradient steps of the reward model."),
-    batch_size: int = typer.Option(256, help="Preference pairs per step."),
+    steps: int = typer.Option(2000, help="Gradient steps of the reward model."),
+    batch_size: int = typer.Option(64, help="Preference pairs per step."),
     hidden: str = typer.Option("256,256,256", help="Hidden layer widths."),
     learning_rate: float = typer.Option(3e-4, help="Adam learning rate."),
     scale: str = typer.Option("minmax", help="minmax ([0, 1]), standard or none."),
@@ -399,6 +400,7 @@ def relabel(
 
 
 # -------------------------------------------------------------------------------- datasets
+BUDGET = Budget()
 @datasets_app.command("list")
 @friendly
 def datasets_list() -> None:
@@ -422,19 +424,26 @@ def datasets_build(
                                  "builds medium, medium-replay, random) or an alias such as "
                                  "hopper-medium."),
     seed: int = typer.Option(0, help="Seed of the behaviour policy and rollouts."),
-    max_train_steps: int = typer.Option(300_000, help="Give up if SAC is not medium by then."),
-    medium_steps: int = typer.Option(1_000_000, help="Steps of medium rollouts."),
-    random_steps: int = typer.Option(100_000, help="Steps of random rollouts."),
+    max_train_steps: int = typer.Option(BUDGET.max_train_steps, help="Give up if SAC is not "
+                                        "medium by then."),
+    medium_steps: int = typer.Option(BUDGET.medium_steps, help="Steps of medium rollouts."),
+    random_steps: int = typer.Option(BUDGET.random_steps, help="Steps of random rollouts."),
     expert_train_steps: int = typer.Option(0, help="Extra SAC steps for expert data (0: no "
                                            "expert / medium-expert)."),
-    expert_steps: int = typer.Option(1_000_000, help="Steps of expert rollouts."),
-    eval_every: int = typer.Option(5_000, help="Evaluate and checkpoint SAC this often."),
-    learning_starts: int = typer.Option(5_000, help="SAC's random warm-up steps."),
-    net_arch: str = typer.Option("256,256", help="SAC hidden layer sizes."),
+    expert_steps: int = typer.Option(BUDGET.expert_steps, help="Steps of expert rollouts."),
+    eval_every: int = typer.Option(BUDGET.eval_every, help="Evaluate SAC this often."),
+    checkpoint_every: int = typer.Option(BUDGET.checkpoint_every, help="Checkpoint SAC and "
+                                         "its replay buffer this often."),
+    learning_starts: int = typer.Option(BUDGET.learning_starts, help="SAC's random warm-up "
+                                        "steps."),
+    net_arch: str = typer.Option(",".join(map(str, BUDGET.net_arch)), help="SAC hidden "
+                                 "layer sizes."),
+    n_envs: int = typer.Option(BUDGET.n_envs, help="Training envs stepped together (one SAC "
+                               "update per n_envs steps)."),
 ) -> None:
     """Build D4RL-style datasets locally (SB3 SAC trained to 'medium')."""
     from oppo_sb.datasets import TASKS, parse_alias
-    from oppo_sb.envs.build import Budget, Builder
+    from oppo_sb.envs.build import Builder
 
     alias = parse_alias(target.removeprefix("minari:"))
     if alias is not None:
@@ -451,7 +460,8 @@ def datasets_build(
     budget = Budget(max_train_steps=max_train_steps, medium_steps=medium_steps,
                     random_steps=random_steps, expert_train_steps=expert_train_steps,
                     expert_steps=expert_steps, eval_every=eval_every,
-                    learning_starts=learning_starts, net_arch=layers)
+                    checkpoint_every=checkpoint_every, learning_starts=learning_starts,
+                    net_arch=layers, n_envs=n_envs)
     builder = Builder(task, budget, seed=seed, progress=lambda m: console.print(m))
     for kind, dataset in builder.build(kinds).items():
         console.print(f"built {dataset.id}: {dataset.total_episodes} episodes, "

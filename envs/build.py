@@ -34,11 +34,13 @@ from oppo_sb.errors import OPPOError
 class Budget:
     """How much to spend on a build (env steps unless stated)."""
 
-    max_train_steps: int = 300_000
+    max_train_steps: int = 1_000_000
     """Give up if the behaviour policy is not "medium" after this many training steps."""
-    eval_every: int = 5_000
-    """Evaluate (and checkpoint) the behaviour policy this often."""
+    eval_every: int = 10_000
+    """Evaluate the behaviour policy this often."""
     eval_episodes: int = 5
+    checkpoint_every: int = 50_000
+    """Save the agent and its replay buffer this often (and when medium is reached)."""
     medium_fraction: float = 1 / 3
     """Stop when evaluation reaches random + fraction * (expert - random)."""
     medium_steps: int = 1_000_000
@@ -47,8 +49,13 @@ class Budget:
     """Extra training after medium for the expert policy; 0 builds no expert data."""
     expert_steps: int = 1_000_000
     learning_starts: int = 5_000
-    net_arch: tuple[int, ...] = (256, 256)
+    net_arch: tuple[int, ...] = (64, 64)
+    """SAC's hidden layers. On 2 CPU cores 64x64 runs about twice as many updates per second
+    as 256x256 and reached hopper's medium return in about as many updates."""
     batch_size: int = 256
+    n_envs: int = 4
+    """Environments stepped together: SAC makes one update per n_envs env steps, and the
+    rollouts batch their action predictions."""
 
 
 @dataclass
@@ -61,11 +68,15 @@ class BuildState:
 
 
 class EpisodeRecorder(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray]):
-    """Keeps every complete episode the wrapped env plays (medium-replay's source)."""
+    """Keeps every complete episode the wrapped env plays (medium-replay's source).
 
-    def __init__(self, env: gym.Env[np.ndarray, np.ndarray]) -> None:
+    :param episodes: a list to append to (recorders of parallel envs can share one)
+    """
+
+    def __init__(self, env: gym.Env[np.ndarray, np.ndarray],
+                 episodes: list[dict[str, np.ndarray]] | None = None) -> None:
         super().__init__(env)
-        self.episodes: list[dict[str, np.ndarray]] = []
+        self.episodes: list[dict[str, np.ndarray]] = [] if episodes is None else episodes
         self._current: dict[str, list[Any]] = {}
 
     def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict[str, Any]]:
@@ -97,19 +108,37 @@ def make_env(env_id: str) -> gym.Env[Any, Any]:
                         "install gymnasium[mujoco]") from None
 
 
-def rollouts(env: gym.Env[Any, Any], act: Callable[[np.ndarray], np.ndarray], seed: int,
-             steps: int = 0, episodes: int = 0) -> list[dict[str, np.ndarray]]:
-    """Complete episodes, until they total ``steps`` steps and number ``episodes``."""
-    recorder = EpisodeRecorder(env)
-    total = 0
-    while total < steps or len(recorder.episodes) < episodes:
-        obs, _ = recorder.reset(seed=seed + len(recorder.episodes))
-        done = False
-        while not done:
-            obs, _, terminated, truncated, _ = recorder.step(act(obs))
-            done = terminated or truncated
-        total += len(recorder.episodes[-1]["actions"])
-    return recorder.episodes
+def rollouts(env_id: str, act: Callable[[np.ndarray], np.ndarray], seed: int,
+             steps: int = 0, episodes: int = 0, n_envs: int = 1
+             ) -> list[dict[str, np.ndarray]]:
+    """Complete episodes of ``n_envs`` envs stepped together, ``act`` mapping a batch of
+    observations to a batch of actions. Episode k starts from ``reset(seed=seed + k)``; no
+    episode starts once those finished total ``steps`` steps and number ``episodes``, and
+    the ones under way are played to the end (so short episodes are not favoured)."""
+    recorded: list[dict[str, np.ndarray]] = []
+    envs = [EpisodeRecorder(make_env(env_id), recorded) for _ in range(n_envs)]
+    started, total = 0, 0
+    obs: dict[int, np.ndarray] = {}
+    for i, env in enumerate(envs):
+        obs[i] = env.reset(seed=seed + started)[0]
+        started += 1
+    while obs:
+        active = sorted(obs)
+        actions = act(np.stack([obs[i] for i in active]))
+        for i, action in zip(active, actions, strict=True):
+            next_obs, _, terminated, truncated, _ = envs[i].step(action)
+            if not (terminated or truncated):
+                obs[i] = next_obs
+                continue
+            total += len(recorded[-1]["actions"])
+            if total < steps or len(recorded) < episodes:
+                obs[i] = envs[i].reset(seed=seed + started)[0]
+                started += 1
+            else:
+                del obs[i]
+    for env in envs:
+        env.close()
+    return recorded
 
 
 def _save_episodes(path: Path, episodes: Sequence[dict[str, np.ndarray]]) -> None:
@@ -163,7 +192,7 @@ class Builder:
             task.expert_score - task.random_score)
 
     # ------------------------------------------------------------------ behaviour policy
-    def _agent(self, env: gym.Env[Any, Any]) -> Any:
+    def _agent(self, env: Any) -> Any:
         from stable_baselines3 import SAC
 
         checkpoint = self.workdir / "behaviour.zip"
@@ -175,6 +204,7 @@ class Builder:
             return agent
         b = self.budget
         return SAC("MlpPolicy", env, learning_starts=b.learning_starts, batch_size=b.batch_size,
+                   buffer_size=min(b.max_train_steps + b.expert_train_steps, 1_000_000),
                    policy_kwargs={"net_arch": list(b.net_arch)}, seed=self.seed, device="cpu",
                    verbose=0)
 
@@ -186,30 +216,38 @@ class Builder:
         return BuildState(raw["trained_steps"], raw["medium_reached"],
                           [(int(t), float(r)) for t, r in raw["evaluations"]])
 
-    def _checkpoint(self, agent: Any, state: BuildState, recorder: EpisodeRecorder) -> None:
+    def _checkpoint(self, agent: Any, state: BuildState,
+                    episodes: Sequence[dict[str, np.ndarray]]) -> None:
         self.workdir.mkdir(parents=True, exist_ok=True)
         agent.save(self.workdir / "behaviour.zip")
         agent.save_replay_buffer(self.workdir / "replay_buffer.pkl")
-        _save_episodes(self.workdir / "replay_episodes.npz", recorder.episodes)
+        _save_episodes(self.workdir / "replay_episodes.npz", episodes)
         tmp = self.workdir / "state.json.tmp"
         tmp.write_text(json.dumps(asdict(state)))
         os.replace(tmp, self.workdir / "state.json")
 
-    def evaluate(self, agent: Any, env: gym.Env[Any, Any]) -> float:
+    def _policy(self, agent: Any, deterministic: bool) -> Callable[[np.ndarray], np.ndarray]:
+        return lambda obs: agent.predict(obs, deterministic=deterministic)[0]
+
+    def evaluate(self, agent: Any) -> float:
         """Mean return of the deterministic policy over ``eval_episodes`` episodes."""
-        episodes = rollouts(env, lambda o: agent.predict(o, deterministic=True)[0],
-                            seed=10_000 + self.seed, episodes=self.budget.eval_episodes)
+        n = self.budget.eval_episodes
+        episodes = rollouts(self.task.env_id, self._policy(agent, True),
+                            seed=10_000 + self.seed, episodes=n, n_envs=n)
         return float(np.mean([e["rewards"].sum() for e in episodes]))
 
     def train_to_medium(self) -> tuple[Any, list[dict[str, np.ndarray]], BuildState]:
         """Train (or resume) SAC until its evaluation return reaches the medium target."""
-        recorder = EpisodeRecorder(make_env(self.task.env_id))
-        recorder.episodes = _load_episodes(self.workdir / "replay_episodes.npz")
-        recorder.reset(seed=self.seed + len(recorder.episodes))
-        eval_env = make_env(self.task.env_id)
-        agent = self._agent(recorder)
-        state = self._state()
+        from stable_baselines3.common.vec_env import DummyVecEnv
+
         b = self.budget
+        replay = _load_episodes(self.workdir / "replay_episodes.npz")
+        make_env(self.task.env_id).close()  # a clear error before SB3 builds anything
+        venv = DummyVecEnv([lambda: EpisodeRecorder(gym.make(self.task.env_id), replay)]
+                           * b.n_envs)
+        agent = self._agent(venv)
+        state = self._state()
+        saved = state.trained_steps
         while not state.medium_reached:
             if state.trained_steps >= b.max_train_steps:
                 best = max((r for _, r in state.evaluations), default=float("nan"))
@@ -219,14 +257,16 @@ class Builder:
                     "the budget (--max-train-steps)")
             chunk = min(b.eval_every, b.max_train_steps - state.trained_steps)
             agent.learn(chunk, reset_num_timesteps=False)
-            state.trained_steps += chunk
-            score = self.evaluate(agent, eval_env)
+            state.trained_steps = int(agent.num_timesteps)
+            score = self.evaluate(agent)
             state.evaluations.append((state.trained_steps, score))
             state.medium_reached = score >= self.target
-            self._checkpoint(agent, state, recorder)
+            if state.medium_reached or state.trained_steps - saved >= b.checkpoint_every:
+                self._checkpoint(agent, state, replay)
+                saved = state.trained_steps
             self.progress(f"{self.task.name}: {state.trained_steps} steps, evaluation "
                           f"{score:.1f} (medium target {self.target:.1f})")
-        return agent, recorder.episodes, state
+        return agent, replay, state
 
     # ------------------------------------------------------------------------- datasets
     def build(self, kinds: Sequence[str] = ("medium", "medium-replay", "random")
@@ -246,6 +286,7 @@ class Builder:
             raise OPPOError(f"{', '.join(existing)} already exist locally; delete them first "
                             "(minari delete <id>)")
         env = make_env(self.task.env_id)
+        n_envs = self.budget.n_envs
         episodes: dict[str, list[dict[str, np.ndarray]]] = {}
         recipe: dict[str, Any] = {"budget": asdict(self.budget), "seed": self.seed,
                                   "env_id": self.task.env_id, "behaviour": "SB3 SAC"}
@@ -257,23 +298,22 @@ class Builder:
             if {"medium", "medium-expert"} & set(kinds):
                 self.progress(f"{self.task.name}: recording medium rollouts")
                 episodes["medium"] = rollouts(
-                    env, lambda o: agent.predict(o, deterministic=False)[0],
-                    seed=self.seed + 1_000_000, steps=self.budget.medium_steps)
+                    self.task.env_id, self._policy(agent, False), seed=self.seed + 1_000_000,
+                    steps=self.budget.medium_steps, n_envs=4 * n_envs)
             if {"expert", "medium-expert"} & set(kinds):
                 self.progress(f"{self.task.name}: training on to expert")
                 agent.learn(self.budget.expert_train_steps, reset_num_timesteps=False)
-                recipe["expert_evaluation_return"] = self.evaluate(agent, make_env(
-                    self.task.env_id))
+                recipe["expert_evaluation_return"] = self.evaluate(agent)
                 episodes["expert"] = rollouts(
-                    env, lambda o: agent.predict(o, deterministic=False)[0],
-                    seed=self.seed + 2_000_000, steps=self.budget.expert_steps)
+                    self.task.env_id, self._policy(agent, False), seed=self.seed + 2_000_000,
+                    steps=self.budget.expert_steps, n_envs=4 * n_envs)
                 episodes["medium-expert"] = episodes["medium"] + episodes["expert"]
         if "random" in kinds:
             space = env.action_space
             space.seed(self.seed)
-            episodes["random"] = rollouts(env, lambda o: space.sample(),
-                                          seed=self.seed + 3_000_000,
-                                          steps=self.budget.random_steps)
+            episodes["random"] = rollouts(
+                self.task.env_id, lambda obs: np.stack([space.sample() for _ in obs]),
+                seed=self.seed + 3_000_000, steps=self.budget.random_steps, n_envs=n_envs)
         out = {}
         for kind in kinds:
             eps = episodes[kind]

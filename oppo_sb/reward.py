@@ -94,7 +94,7 @@ class RewardModel:
         accuracy = float(correct.sum() / decided.sum()) if decided.any() else float("nan")
         return loss, accuracy
 
-    def fit(self, dataset: Any, preferences: Any, steps: int = 3000, batch_size: int = 256,
+    def fit(self, dataset: Any, preferences: Any, steps: int = 2000, batch_size: int = 64,
             learning_rate: float = 3e-4, val_fraction: float = 0.1,
             progress: Callable[[int, dict[str, float]], None] | None = None
             ) -> dict[str, float]:

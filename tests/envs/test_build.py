@@ -50,7 +50,8 @@ def test_medium_replay_is_what_training_saw(built):
     builder, out, _, _ = built
     replay = out["medium-replay"]
     assert replay.total_steps <= builder._state().trained_steps
-    assert replay.total_steps > builder._state().trained_steps - 40  # only the last is cut
+    # only the episodes under way in each of the n_envs training envs are cut
+    assert replay.total_steps > builder._state().trained_steps - 40 * TINY_BUDGET.n_envs
 
 
 def test_an_interrupted_build_resumes(built, tmp_path, monkeypatch):

@@ -1,0 +1,335 @@
+"""OPPO against its baselines on the same data: one resumable harness, one results file.
+
+    python benchmarks/harness.py run --datasets hopper-medium,hopper-medium-replay \
+        --methods oppo,oppo-a,iql+r,iql+rpsi,dt+r,bc --seeds 0,1,2 --steps 5000 --jobs 2
+    python benchmarks/harness.py run --datasets hopper-medium --methods oppo \
+        --labels 500,1000,50000                                  # claim (d)
+    python benchmarks/harness.py run --datasets hopper-medium --methods oppo \
+        --variant z_dim=8 --variant alpha=0.1                    # appendix vs public code
+    python benchmarks/harness.py table                           # rewrites RESULTS.md
+
+Every method sees the same dataset, the same scripted labels (by seed and count), the same
+number of gradient steps and the same 10 evaluation episodes (env seeds 1000..1009) with its
+final policy. Each finished run appends one JSON line to benchmarks/results.jsonl; a rerun
+skips what is already there. OPPO runs add rows for the policy conditioned on the best and
+the worst dataset segment's embedding (``oppo@z_high``, ``oppo@z_low``) and, for seed 0, the
+z-space percentile (``zspace``). d3rlpy (IQL, DT, BC) runs in its own environment
+(.venv-d3rlpy, see benchmarks/minari_consumers.sh) through benchmarks/d3rlpy_baselines.py.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import itertools
+import json
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+RESULTS = HERE / "results.jsonl"
+RUNS = HERE / "runs"
+FIGURES = HERE / "figures"
+D3RLPY_PYTHON = ROOT / ".venv-d3rlpy" / "bin" / "python"
+METHODS = ("oppo", "oppo-a", "iql+r", "iql+rpsi", "dt+r", "bc")
+EVAL_EPISODES = 10
+EVAL_SEED = 1000
+REWARD_MODEL_STEPS = 2000
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    # Same shape as the paper's model at a quarter of its width and two thirds of its depth:
+    # about 8x cheaper per step, so 3 seeds x 6 methods fit in hours on 2 CPU cores.
+    "cpu": {"embed_dim": 64, "n_layer": 2},
+}
+"""Overrides of the dataset's benchmarks/configs/<dataset>.yaml (the paper's values)."""
+
+
+# ------------------------------------------------------------------------------ run specs
+def run_key(spec: dict[str, Any]) -> tuple[Any, ...]:
+    return (spec["method"], spec["dataset"], spec["seed"], spec["steps"], spec["labels"],
+            spec["variant"], spec["preset"])
+
+
+def load_results(path: Path | None = None) -> list[dict[str, Any]]:
+    path = path or RESULTS
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+_append_lock = threading.Lock()
+
+
+def append_results(rows: list[dict[str, Any]], path: Path | None = None) -> None:
+    with _append_lock, (path or RESULTS).open("a") as fh:
+        for row in rows:
+            fh.write(json.dumps(row) + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores"
+
+
+def oppo_config(spec: dict[str, Any]) -> dict[str, Any]:
+    """The dataset's paper config, the preset's overrides, the variant's, and warm-up scaled
+    to the budget (the paper warms up over 10% of its steps)."""
+    import yaml
+
+    path = HERE / "configs" / f"{spec['dataset']}.yaml"
+    values = yaml.safe_load(path.read_text()) if path.exists() else {}
+    values.update(PRESETS[spec["preset"]])
+    values["warmup_steps"] = min(values.get("warmup_steps", 10_000), max(spec["steps"] // 10, 1))
+    if spec["method"] == "oppo-a":
+        values["alpha"] = 0.0
+    for item in filter(None, spec["variant"].split(",")):
+        key, value = item.split("=", 1)
+        values[key] = yaml.safe_load(value)
+    return values
+
+
+def _threads(count: int) -> None:
+    import torch
+
+    torch.set_num_threads(count)
+
+
+# ---------------------------------------------------------------------------------- jobs
+def preferences_for(spec: dict[str, Any], data: Any) -> Any:
+    """The scripted labels every method of this (dataset, labels, seed) shares."""
+    from oppo_sb import PreferenceSet, scripted_preferences
+
+    path = RUNS / "prefs" / f"{spec['dataset']}-l{spec['labels']}-s{spec['seed']}.zip"
+    if path.exists():
+        return PreferenceSet.load(path)
+    prefs = scripted_preferences(data, spec["labels"], spec["segment_len"], seed=spec["seed"])
+    prefs.save(path)
+    return prefs
+
+
+def _score_row(spec: dict[str, Any], method: str, returns: list[float], wall: float,
+               refs: tuple[float, float] | None, **extra: Any) -> dict[str, Any]:
+    import numpy as np
+
+    from oppo_sb.datasets import normalized_score
+
+    mean, std = float(np.mean(returns)), float(np.std(returns))
+    norm = normalized_score(mean, refs)
+    return {**{k: spec[k] for k in ("dataset", "seed", "steps", "labels", "variant", "preset")},
+            "method": method, "score": mean, "score_std": std, "normalized": norm,
+            "normalized_std": None if refs is None else 100 * std / (refs[1] - refs[0]),
+            "returns": [float(r) for r in returns], "wall_s": round(wall, 1),
+            "machine": spec["machine"], "date": spec["date"], "command": spec["command"],
+            **extra}
+
+
+def job_oppo(spec: dict[str, Any]) -> list[dict[str, Any]]:
+    from oppo_sb import OPPO, OPPOConfig
+    from oppo_sb.analysis import plot_z_space, z_space
+    from oppo_sb.data import as_trajectory_dataset
+    from oppo_sb.envs.evaluation import evaluate_returns
+
+    data = as_trajectory_dataset(f"minari:{spec['dataset']}")
+    prefs = preferences_for(spec, data)
+    config = OPPOConfig.from_dict(oppo_config(spec))
+    started = time.perf_counter()
+    model = OPPO(data.observation_space, data.action_space, config, seed=spec["seed"],
+                 device="cpu")
+    model.learn(data, prefs, spec["steps"], log_interval=0)
+    wall = time.perf_counter() - started
+    name = f"{spec['method']}{'[' + spec['variant'] + ']' if spec['variant'] else ''}"
+    model.save(RUNS / spec["dataset"] / f"{name}-l{spec['labels']}-s{spec['seed']}-"
+               f"{spec['steps']}-{spec['preset']}.zip")
+    env_id = data.env_spec.id
+    rows = [_score_row(spec, spec["method"], evaluate_returns(
+        model, env_id, EVAL_EPISODES, EVAL_SEED, n_envs=EVAL_EPISODES).tolist(), wall,
+        data.ref_scores, config=config.to_dict())]
+    if spec["method"] == "oppo" and not spec["variant"]:
+        best, worst = data.extreme_segments(config.context_len)
+        for label, segment in (("oppo@z_high", best), ("oppo@z_low", worst)):
+            with model.using_context(model.encode(segment)[0]):
+                returns = evaluate_returns(model, env_id, EVAL_EPISODES, EVAL_SEED,
+                                           n_envs=EVAL_EPISODES)
+            rows.append(_score_row(spec, label, returns.tolist(), wall, data.ref_scores))
+        if spec["seed"] == 0:
+            space = z_space(model, data, segments=1000, seed=0)
+            FIGURES.mkdir(exist_ok=True)
+            figure = FIGURES / f"zspace-{spec['dataset']}-l{spec['labels']}.png"
+            try:
+                plot_z_space(space, figure, title=f"{spec['dataset']}: z* among 1000 windows")
+            except Exception as exc:  # matplotlib missing: keep the numbers
+                print(f"no figure: {exc}", file=sys.stderr)
+            rows.append({**rows[0], "method": "zspace", "percentile": space.percentile,
+                         "near_return": space.near_return(),
+                         "mean_window_return": float(space.returns.mean()),
+                         "figure": str(figure.relative_to(HERE))})
+    return rows
+
+
+def job_d3rlpy(spec: dict[str, Any]) -> list[dict[str, Any]]:
+    from oppo_sb.data import load_minari
+    from oppo_sb.datasets import resolve_dataset_id
+
+    if not D3RLPY_PYTHON.exists():
+        raise SystemExit("d3rlpy's environment is missing; create it with "
+                         "'bash benchmarks/minari_consumers.sh <dataset id>'")
+    dataset_id = resolve_dataset_id(f"minari:{spec['dataset']}")
+    extra: dict[str, Any] = {}
+    started = time.perf_counter()
+    if spec["method"] == "iql+rpsi":
+        dataset_id, extra = relabelled(spec, dataset_id)
+    algo = spec["method"].split("+")[0]
+    cfg = oppo_config({**spec, "method": "oppo", "variant": ""})
+    cmd = [str(D3RLPY_PYTHON), str(HERE / "d3rlpy_baselines.py"), algo, dataset_id,
+           "--seed", str(spec["seed"]), "--steps", str(spec["steps"]),
+           "--episodes", str(EVAL_EPISODES), "--eval-seed", str(EVAL_SEED),
+           "--context-len", str(cfg.get("context_len", 20)),
+           "--n-layer", str(cfg.get("n_layer", 3)), "--embed-dim", str(cfg.get("embed_dim", 128))]
+    done = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy())
+    lines = [ln for ln in done.stdout.splitlines() if ln.startswith("{")]
+    if done.returncode != 0 or not lines:
+        tail = (done.stderr or done.stdout).strip().splitlines()[-1:]
+        raise RuntimeError(f"{' '.join(cmd)} failed: {tail}")
+    out = json.loads(lines[-1])
+    refs = load_minari(spec["dataset"]).storage.metadata
+    ref_scores = (refs["ref_min_score"], refs["ref_max_score"]) \
+        if refs.get("ref_min_score") is not None else None
+    return [_score_row(spec, spec["method"], out["returns"], time.perf_counter() - started,
+                       ref_scores, train_wall_s=out["train_wall_s"], d3rlpy=out["d3rlpy"],
+                       target_return=out["target_return"], **extra)]
+
+
+def relabelled(spec: dict[str, Any], dataset_id: str) -> tuple[str, dict[str, Any]]:
+    """Fit the Bradley-Terry model on this run's labels and relabel the dataset (cached)."""
+    import minari
+
+    from oppo_sb.data import as_trajectory_dataset
+    from oppo_sb.reward import RewardModel
+
+    base = dataset_id.rsplit("-v", 1)[0]
+    target = f"{base}-rpsi-l{spec['labels']}-s{spec['seed']}-v0"
+    model_file = RUNS / spec["dataset"] / f"reward-l{spec['labels']}-s{spec['seed']}.zip"
+    if target in minari.list_local_datasets() and model_file.exists():
+        return target, {"reward_model": RewardModel.load(model_file, device="cpu").metrics}
+    data = as_trajectory_dataset(f"minari:{dataset_id}")
+    prefs = preferences_for(spec, data)
+    model = RewardModel.for_dataset(data, seed=spec["seed"], device="cpu")
+    metrics = model.fit(data, prefs, steps=REWARD_MODEL_STEPS)
+    if target in minari.list_local_datasets():
+        minari.delete_dataset(target)
+    model.relabel(dataset_id, target)
+    model.save(model_file)
+    return target, {"reward_model": metrics}
+
+
+def run_job(spec: dict[str, Any]) -> list[dict[str, Any]]:
+    _threads(spec["threads"])
+    if spec["method"] in ("oppo", "oppo-a"):
+        return job_oppo(spec)
+    return job_d3rlpy(spec)
+
+
+# --------------------------------------------------------------------------------- driver
+def command_run(args: argparse.Namespace) -> None:
+    done = {run_key(r) for r in load_results() if r["method"] in METHODS}
+    specs = []
+    for dataset, method, labels, variant, seed in itertools.product(
+            args.datasets.split(","), args.methods.split(","),
+            [int(n) for n in args.labels.split(",")], args.variant or [""],
+            [int(s) for s in args.seeds.split(",")]):
+        if method not in METHODS:
+            raise SystemExit(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+        if variant and method != "oppo":
+            continue
+        spec = {"method": method, "dataset": dataset, "seed": seed, "steps": args.steps,
+                "labels": labels, "variant": variant, "preset": args.preset,
+                "segment_len": args.segment_len, "threads": args.threads,
+                "machine": machine(), "date": datetime.date.today().isoformat(),
+                "command": "python benchmarks/harness.py " + shlex.join(sys.argv[1:])}
+        if run_key(spec) in done:
+            print(f"skip {method} {dataset} seed {seed} (in {RESULTS})", flush=True)
+            continue
+        specs.append(spec)
+    print(f"{len(specs)} runs to do", flush=True)
+
+    def one(spec: dict[str, Any]) -> None:
+        label = f"{spec['method']} {spec['dataset']} seed {spec['seed']} labels " \
+                f"{spec['labels']} {spec['variant']}".strip()
+        print(f"start {label}", flush=True)
+        started = time.perf_counter()
+        child = subprocess.run([sys.executable, __file__, "job", json.dumps(spec)],
+                               capture_output=True, text=True,
+                               env={**os.environ, "OMP_NUM_THREADS": str(spec["threads"])})
+        lines = [ln for ln in child.stdout.splitlines() if ln.startswith("[")]
+        if child.returncode != 0 or not lines:
+            tail = child.stderr.strip().splitlines()[-3:]
+            print(f"FAILED {label}: {' | '.join(tail)}", flush=True)
+            return
+        rows = json.loads(lines[-1])
+        append_results(rows)
+        scores = ", ".join(f"{r['method']} {r['normalized']:.1f}" for r in rows
+                           if r.get("normalized") is not None and r["method"] != "zspace")
+        print(f"done {label} in {time.perf_counter() - started:.0f}s: {scores}", flush=True)
+
+    with ThreadPoolExecutor(args.jobs) as pool:
+        list(pool.map(one, specs))
+
+
+def command_job(args: argparse.Namespace) -> None:
+    print(json.dumps(run_job(json.loads(args.spec))))
+
+
+def main() -> None:
+    global RESULTS
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run what is missing from the results file")
+    run.add_argument("--datasets", default="hopper-medium,hopper-medium-replay")
+    run.add_argument("--methods", default=",".join(METHODS))
+    run.add_argument("--seeds", default="0,1,2")
+    run.add_argument("--steps", type=int, default=5000, help="gradient steps, every method")
+    run.add_argument("--labels", default="1000", help="scripted pairs (comma-separated)")
+    run.add_argument("--segment-len", type=int, default=20)
+    run.add_argument("--variant", action="append", help="OPPO config overrides k=v[,k=v]")
+    run.add_argument("--preset", choices=tuple(PRESETS), default="cpu")
+    run.add_argument("--jobs", type=int, default=1, help="runs at a time")
+    run.add_argument("--threads", type=int, default=1, help="torch threads per run")
+    job = sub.add_parser("job")
+    job.add_argument("spec")
+    table = sub.add_parser("table", help="rewrite benchmarks/RESULTS.md")
+    table.add_argument("--output", type=Path, default=HERE / "RESULTS.md")
+    for p in (run, table):
+        p.add_argument("--results", type=Path, default=RESULTS, help="the results file")
+    args = parser.parse_args()
+    if args.command != "job":
+        RESULTS = args.results
+    if args.command == "run":
+        command_run(args)
+    elif args.command == "job":
+        command_job(args)
+    else:
+        from tables import write_tables  # benchmarks/tables.py
+
+        write_tables(load_results(), args.output)
+
+
+if __name__ == "__main__":
+    main()

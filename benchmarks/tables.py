@@ -1,0 +1,133 @@
+"""Turn benchmarks/results.jsonl into the tables of benchmarks/RESULTS.md.
+
+Cells are the mean +- standard deviation over seeds of the normalised score (D4RL's 0-100
+scale with the dataset's reference returns); ``(n=k)`` marks cells with fewer than 3 seeds
+and ``-`` runs not done yet.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+DEFAULT_LABELS = 1000
+COMPARISON = ("oppo", "iql+r", "iql+rpsi", "dt+r", "bc")
+PUBLISHED = {
+    # Normalised scores on D4RL's -v2 data, as published: OPPO (Kang et al. 2023, Table 3),
+    # IQL (Kostrikov et al. 2022, Table 1), DT and BC (Chen et al. 2021 / Kostrikov et al.).
+    "hopper-medium": {"oppo": 86.3, "iql+r": 66.3, "dt+r": 67.6, "bc": 52.9},
+    "hopper-medium-replay": {"oppo": 88.9, "iql+r": 94.7, "dt+r": 82.7, "bc": 18.1},
+}
+NAMES = {"oppo": "OPPO", "oppo-a": "OPPO-a", "iql+r": "IQL+r", "iql+rpsi": "IQL+r_psi",
+         "dt+r": "DT+r", "bc": "BC", "oppo@z_high": "OPPO at z_high",
+         "oppo@z_low": "OPPO at z_low"}
+
+
+def cell(rows: Sequence[dict[str, Any]]) -> str:
+    scores = [r["normalized"] for r in rows if r.get("normalized") is not None]
+    if not scores:
+        return "-"
+    seeds = len({r["seed"] for r in rows})
+    text = f"{np.mean(scores):.1f} +- {np.std(scores):.1f}" if len(scores) > 1 \
+        else f"{scores[0]:.1f}"
+    return text + (f" (n={seeds})" if seeds < 3 else "")
+
+
+def markdown(header: Sequence[str], body: Iterable[Sequence[str]]) -> list[str]:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(row) + " |" for row in body]
+    return lines
+
+
+def select(rows: Iterable[dict[str, Any]], **where: Any) -> list[dict[str, Any]]:
+    return [r for r in rows if all(r.get(k) == v for k, v in where.items())]
+
+
+def commands(rows: Iterable[dict[str, Any]]) -> list[str]:
+    seen: dict[str, None] = {}
+    for r in rows:
+        seen.setdefault(r["command"], None)
+    return [f"    {c}" for c in seen]
+
+
+def budget_section(rows: list[dict[str, Any]], steps: int, preset: str) -> list[str]:
+    out = [f"## Budget: {steps} gradient steps, `{preset}` preset", ""]
+    datasets = sorted({r["dataset"] for r in rows})
+    base = [r for r in rows if r["variant"] == "" and r["labels"] == DEFAULT_LABELS]
+
+    def block(title: str, header: Sequence[str], body: list[list[str]], used: list[dict[str, Any]],
+              note: str = "") -> None:
+        out.extend([f"### {title}", ""])
+        if note:
+            out.extend([note, ""])
+        out.extend(markdown(header, body))
+        out.extend(["", "Produced by:", "", *commands(used), ""])
+
+    used = [r for r in base if r["method"] in COMPARISON]
+    block("(a) OPPO against offline RL on true rewards and the two-step pipeline",
+          ["dataset", *(NAMES[m] for m in COMPARISON)],
+          [[d, *(cell(select(used, dataset=d, method=m)) for m in COMPARISON)]
+           for d in datasets]
+          + [[f"{d} (published, D4RL)", *(f"{PUBLISHED[d][m]}" if m in PUBLISHED.get(d, {})
+                                          else "" for m in COMPARISON)]
+             for d in datasets if d in PUBLISHED],
+          used, f"{DEFAULT_LABELS} scripted labels; IQL+r_psi runs IQL on the dataset "
+          "relabelled by a Bradley-Terry reward model fitted to the same labels.")
+    contexts = ("oppo", "oppo@z_high", "oppo@z_low")
+    used = [r for r in base if r["method"] in contexts]
+    block("(b) The policy under z*, z_high (best segment) and z_low (worst segment)",
+          ["dataset", "z*", "z_high", "z_low"],
+          [[d, *(cell(select(used, dataset=d, method=m)) for m in contexts)] for d in datasets],
+          used)
+    used = [r for r in base if r["method"] in ("oppo", "oppo-a")]
+    block("(c) OPPO against OPPO-a (no preference gradient into the encoder, alpha = 0)",
+          ["dataset", "OPPO", "OPPO-a"],
+          [[d, *(cell(select(used, dataset=d, method=m)) for m in ("oppo", "oppo-a"))]
+           for d in datasets], used)
+    oppo = [r for r in rows if r["method"] == "oppo" and r["variant"] == ""]
+    counts = sorted({r["labels"] for r in oppo})
+    block("(d) Number of labels", ["dataset", *(f"{n} labels" for n in counts)],
+          [[d, *(cell(select(oppo, dataset=d, labels=n)) for n in counts)] for d in datasets],
+          oppo)
+    variants = ["", *sorted({r["variant"] for r in rows if r["variant"]})]
+    tuned = [r for r in rows if r["method"] == "oppo" and r["labels"] == DEFAULT_LABELS]
+    block("(e) Hyperparameters: the appendix (z_dim 16, alpha 0.5) against the public code",
+          ["dataset", *(v or "z_dim=16, alpha=0.5" for v in variants)],
+          [[d, *(cell(select(tuned, dataset=d, variant=v)) for v in variants)]
+           for d in datasets], tuned)
+    spaces = [r for r in rows if r["method"] == "zspace"]
+    if spaces:
+        out.extend(["### z-space: where z* sits among 1000 dataset windows (seed 0)", "",
+                    "The percentile is the share of windows whose mean distance to the other "
+                    "windows is below z*'s; the returns are of 20-step windows.", ""])
+        out.extend(markdown(
+            ["dataset", "labels", "z* percentile", "return nearest 10% to z*", "mean return",
+             "picture"],
+            [[r["dataset"], str(r["labels"]), f"{r['percentile']:.0f}",
+              f"{r['near_return']:.1f}", f"{r['mean_window_return']:.1f}",
+              f"[png]({r['figure']})"] for r in spaces]))
+        out.append("")
+    return out
+
+
+def write_tables(rows: list[dict[str, Any]], path: Path) -> None:
+    groups: dict[tuple[int, str], list[dict[str, Any]]] = defaultdict(list)
+    for r in rows:
+        groups[(r["steps"], r["preset"])].append(r)
+    machines = sorted({r["machine"] for r in rows})
+    lines = ["# Benchmark results", "",
+             "Generated by `python benchmarks/harness.py table` from `benchmarks/results.jsonl`"
+             " (edit the harness, not this file). Normalised scores (0 = D4RL's random, 100 = "
+             "its expert return), mean +- std over seeds, each seed's final policy evaluated "
+             "on 10 episodes.", "",
+             "Machine: " + "; ".join(machines) if machines else "No results yet.", ""]
+    for (steps, preset), group in sorted(groups.items()):
+        lines.extend(budget_section(group, steps, preset))
+    notes = path.with_name("RESULTS_NOTES.md")
+    if notes.exists():
+        lines.extend(["## Reading these numbers", "", notes.read_text().strip(), ""])
+    path.write_text("\n".join(lines))

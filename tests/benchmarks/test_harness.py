@@ -1,0 +1,80 @@
+"""The benchmark harness's bookkeeping: resumable results, configs and tables."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"
+
+
+def _module(name: str):
+    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+harness = _module("harness")
+tables = _module("tables")
+
+
+def _row(method, seed, normalized, dataset="hopper-medium", labels=1000, variant=""):
+    return {"method": method, "dataset": dataset, "seed": seed, "steps": 1000,
+            "labels": labels, "variant": variant, "preset": "cpu", "normalized": normalized,
+            "machine": "test cpu", "command": "python benchmarks/harness.py run"}
+
+
+def test_results_append_and_skip(tmp_path, monkeypatch):
+    monkeypatch.setattr(harness, "RESULTS", tmp_path / "r.jsonl")
+    rows = [_row("oppo", 0, 50.0), _row("bc", 0, 40.0)]
+    harness.append_results(rows)
+    harness.append_results([_row("oppo", 1, 60.0)])
+    loaded = harness.load_results()
+    assert loaded == [*rows, _row("oppo", 1, 60.0)]
+    assert harness.run_key(_row("oppo", 1, 0.0)) in {harness.run_key(r) for r in loaded}
+
+
+def test_config_layers_paper_preset_variant_and_budget():
+    spec = {"dataset": "hopper-medium", "preset": "cpu", "steps": 1000, "method": "oppo-a",
+            "variant": "z_dim=8,margin=2.0"}
+    cfg = harness.oppo_config(spec)
+    assert cfg["embed_dim"] == 64 and cfg["n_layer"] == 2  # the preset
+    assert cfg["alpha"] == 0.0 and cfg["z_dim"] == 8 and cfg["margin"] == 2.0
+    assert cfg["warmup_steps"] == 100 and cfg["learning_rate"] == 1e-4  # paper value kept
+    paper = harness.oppo_config({**spec, "preset": "paper", "steps": 10**6, "method": "oppo",
+                                 "variant": ""})
+    assert paper["embed_dim"] == 128 and paper["warmup_steps"] == 10_000
+
+
+def test_cells_mark_missing_seeds_and_runs():
+    assert tables.cell([_row("oppo", s, v) for s, v in enumerate((50.0, 60.0, 70.0))]) \
+        == "60.0 +- 8.2"
+    assert tables.cell([_row("oppo", 0, 50.0)]) == "50.0 (n=1)"
+    assert tables.cell([]) == "-"
+
+
+def test_tables_have_every_claim_and_the_command(tmp_path):
+    rows = [_row("oppo", 0, 50.0), _row("oppo@z_high", 0, 45.0), _row("oppo@z_low", 0, 5.0),
+            _row("oppo-a", 0, 30.0), _row("iql+r", 0, 40.0), _row("oppo", 0, 20.0, labels=500),
+            _row("oppo", 0, 55.0, variant="z_dim=8")]
+    out = tmp_path / "RESULTS.md"
+    tables.write_tables(rows, out)
+    text = out.read_text()
+    for title in ("(a)", "(b)", "(c)", "(d)", "(e)"):
+        assert title in text
+    assert "| hopper-medium | 50.0 (n=1) | 40.0 (n=1) | - | - | - |" in text
+    assert "| hopper-medium | 20.0 (n=1) | 50.0 (n=1) |" in text  # 500 vs 1000 labels
+    assert "python benchmarks/harness.py run" in text and "test cpu" in text
+
+
+@pytest.mark.parametrize("bad", ["ppo"])
+def test_unknown_method_is_refused(bad, tmp_path, monkeypatch):
+    monkeypatch.setattr(sys, "argv", ["harness.py", "run", "--methods", bad, "--results",
+                                      str(tmp_path / "r.jsonl")])
+    with pytest.raises(SystemExit, match="unknown method"):
+        harness.main()
