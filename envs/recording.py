@@ -6,14 +6,27 @@ import warnings
 from collections.abc import Sequence
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
+from gymnasium.envs.registration import EnvSpec
 
 from oppo_sb.errors import OPPOError
+
+
+class _Described(gym.Env[np.ndarray, np.ndarray]):
+    """Stands in for an env Minari should record but not build (its spec and spaces)."""
+
+    def __init__(self, spec: EnvSpec, observation_space: gym.spaces.Space[Any],
+                 action_space: gym.spaces.Space[Any]) -> None:
+        self.spec = spec
+        self.observation_space = observation_space
+        self.action_space = action_space
 
 
 def write_minari(dataset_id: str, observations: Sequence[np.ndarray],
                  actions: Sequence[np.ndarray], rewards: Sequence[np.ndarray],
                  env: Any, terminations: Sequence[np.ndarray] | None = None,
+                 spaces: tuple[gym.spaces.Space[Any], gym.spaces.Space[Any]] | None = None,
                  **metadata: Any) -> Any:
     """Store episodes as a local Minari dataset and return it.
 
@@ -22,6 +35,8 @@ def write_minari(dataset_id: str, observations: Sequence[np.ndarray],
     :param rewards: per episode (T,)
     :param env: env id, ``EnvSpec`` or env (recorded so ``recover_environment`` works)
     :param terminations: per episode (T,) bool; default: never terminated, truncated at the end
+    :param spaces: (observation, action) spaces; given with an env id, the env is recorded
+        by its registered spec without being built (its dependencies may be absent)
     :param metadata: passed to ``minari.create_dataset_from_buffers`` (ref scores, author...)
     """
     import minari
@@ -43,6 +58,8 @@ def write_minari(dataset_id: str, observations: Sequence[np.ndarray],
             id=k, observations=np.asarray(obs, np.float32), actions=np.asarray(act, np.float32),
             rewards=np.asarray(rew, np.float64).tolist(), terminations=term.tolist(),
             truncations=trunc.tolist()))
+    if spaces is not None and isinstance(env, (str, EnvSpec)):
+        env = _Described(gym.spec(env) if isinstance(env, str) else env, *spaces)
     with warnings.catch_warnings():
         # Minari recommends author, permalink and eval env; their absence is not an error.
         warnings.filterwarnings("ignore", message=".* is set to None", category=UserWarning)
