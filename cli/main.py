@@ -468,6 +468,24 @@ def datasets_build(
                       f"{dataset.total_steps} steps ({kind})")
 
 
+@datasets_app.command("import-robomimic")
+@friendly
+def datasets_import_robomimic(
+    source: Path = typer.Argument(..., help="A robomimic low-dimensional HDF5 file (Lift or "
+                                  "Can)."),
+    dataset_id: str = typer.Option(..., "--id", help="Minari id to write, e.g. "
+                                   "oppo-sb/lift/ph-v0."),
+) -> None:
+    """Import robomimic demonstrations as a Minari dataset (env oppo_sb/Lift-v0 or Can-v0)."""
+    from oppo_sb.envs.robomimic import import_robomimic
+
+    if not source.is_file():
+        raise OPPOError(f"{source} does not exist")
+    dataset = import_robomimic(source, dataset_id)
+    console.print(f"built {dataset.id}: {dataset.total_episodes} episodes, "
+                  f"{dataset.total_steps} steps (env {dataset.spec.env_spec.id})")
+
+
 # --------------------------------------------------------------------------------- inspect
 @app.command("inspect")
 @friendly

@@ -28,6 +28,8 @@ OBS_KEYS = ("object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"
 """robomimic's low-dimensional observation keys, in the order they are concatenated."""
 TASKS = {"Lift": "Lift", "Can": "PickPlaceCan"}
 """Our names -> robosuite environment names."""
+OBS_SIZES = {"Lift": 19, "Can": 23}
+"""Observation sizes: object-state (10 for Lift's cube, 14 for the can) + 3 + 4 + 2."""
 HORIZON = 400
 """Steps per episode (robomimic's rollout horizon for both tasks)."""
 INSTALL = ("pip install 'oppo-sb[robosuite]' && pip install --no-deps robosuite==1.5.2 "

@@ -19,7 +19,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from oppo_sb.envs.manipulation import OBS_KEYS, TASKS
+from oppo_sb.envs.manipulation import OBS_KEYS, OBS_SIZES, TASKS
 from oppo_sb.envs.recording import write_minari
 from oppo_sb.errors import OPPOError
 
@@ -87,6 +87,9 @@ def import_robomimic(path: str | os.PathLike[str], dataset_id: str) -> Any:
                            for m in fh["mask"][key][()]]
                 masks[key] = sorted(position[m] for m in members if m in position)
     task = ENV_NAMES[env_name]
+    if observations[0].shape[1] != OBS_SIZES[task]:
+        raise OPPOError(f"{path}: {task} observations ({', '.join(OBS_KEYS)}) should have "
+                        f"{OBS_SIZES[task]} values, the file's have {observations[0].shape[1]}")
     obs_space = gym.spaces.Box(-np.inf, np.inf, (observations[0].shape[1],), np.float32)
     act_space = gym.spaces.Box(-1.0, 1.0, (actions[0].shape[1],), np.float32)
     description = json.dumps({"source": os.fspath(path), "env_args": env_args,

@@ -39,8 +39,9 @@ needs_robosuite = pytest.mark.skipif(importlib.util.find_spec("robosuite") is No
 
 
 @needs_robosuite
-@pytest.mark.parametrize("task, size", [("Lift", 19), ("Can", 23)])
-def test_env_checker_spaces_and_seeding(task, size):
+@pytest.mark.parametrize("task", ["Lift", "Can"])
+def test_env_checker_spaces_and_seeding(task):
+    size = manipulation.OBS_SIZES[task]
     env = gym.make(f"oppo_sb/{task}-v0")
     check_env(env.unwrapped, skip_render_check=True)
     assert env.observation_space.shape == (size,) and env.action_space.shape == (7,)

@@ -16,8 +16,9 @@ from oppo_sb.envs.robomimic import import_robomimic
 SIZES = {"object": 10, "robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2}
 
 
-def write_robomimic(path, lengths, env_name="Lift", masks=None):
+def write_robomimic(path, lengths, env_name="Lift", masks=None, object_size=None):
     rng = np.random.default_rng(0)
+    sizes = {**SIZES, "object": object_size or (14 if env_name == "PickPlaceCan" else 10)}
     demos = {}
     with h5py.File(path, "w") as fh:
         data = fh.create_group("data")
@@ -27,7 +28,7 @@ def write_robomimic(path, lengths, env_name="Lift", masks=None):
             g = data.create_group(f"demo_{k}")
             g.attrs["num_samples"] = n
             obs = {key: rng.normal(size=(n + 1, d)).astype(np.float32)
-                   for key, d in SIZES.items()}
+                   for key, d in sizes.items()}
             for key, values in obs.items():
                 g.create_dataset(f"obs/{key}", data=values[:-1])
                 g.create_dataset(f"next_obs/{key}", data=values[1:])
@@ -65,10 +66,12 @@ def test_import_matches_the_file(tmp_path, minari_store):
 @pytest.mark.parametrize("change, message", [
     ({"env_name": "Door"}, "knows Lift, PickPlaceCan"),
     ({"drop": "obs/object"}, "lacks object"),
+    ({"object_size": 14}, "should have 19 values"),
 ])
 def test_bad_files_are_one_line_errors(tmp_path, minari_store, change, message):
     path = tmp_path / "bad.hdf5"
-    write_robomimic(path, [4, 4], env_name=change.get("env_name", "Lift"))
+    write_robomimic(path, [4, 4], env_name=change.get("env_name", "Lift"),
+                    object_size=change.get("object_size"))
     if "drop" in change:
         with h5py.File(path, "a") as fh:
             del fh["data/demo_1"][change["drop"]]
@@ -77,3 +80,15 @@ def test_bad_files_are_one_line_errors(tmp_path, minari_store, change, message):
     (tmp_path / "not.hdf5").write_text("hello")
     with pytest.raises(OPPOError, match="cannot read"):
         import_robomimic(tmp_path / "not.hdf5", "oppo-sb/lift/bad-v0")
+
+
+def test_cli_import(tmp_path, minari_store):
+    from typer.testing import CliRunner
+
+    from oppo_sb.cli.main import app
+
+    write_robomimic(tmp_path / "can.hdf5", [4, 6], env_name="PickPlaceCan")
+    out = CliRunner().invoke(app, ["datasets", "import-robomimic", str(tmp_path / "can.hdf5"),
+                                   "--id", "oppo-sb/can/test-v0"])
+    assert out.exit_code == 0, out.output
+    assert "2 episodes, 10 steps (env oppo_sb/Can-v0)" in out.output
