@@ -6,6 +6,7 @@ import ast
 import functools
 import inspect
 import itertools
+import json
 import sys
 import traceback
 from collections.abc import Callable
@@ -127,10 +128,14 @@ def _make_vec_env(env_id: str, n_envs: int) -> Any:
 
 
 def _evaluate(model: Any, env_id: str, episodes: int, seed: int) -> tuple[float, float]:
+    """Mean and std of the returns; prints the success rate for envs that report one."""
     import oppo_sb.envs  # noqa: F401
-    from oppo_sb.envs.evaluation import evaluate_returns
+    from oppo_sb.envs.evaluation import evaluate_episodes
 
-    returns = evaluate_returns(model, env_id, episodes, seed)
+    returns, successes = evaluate_episodes(model, env_id, episodes, seed)
+    if successes is not None:
+        console.print(f"success rate {successes.mean():.0%} ({int(successes.sum())} of "
+                      f"{len(successes)} episodes)", highlight=False)
     return float(returns.mean()), float(returns.std())
 
 
@@ -466,6 +471,30 @@ def datasets_build(
     for kind, dataset in builder.build(kinds).items():
         console.print(f"built {dataset.id}: {dataset.total_episodes} episodes, "
                       f"{dataset.total_steps} steps ({kind})")
+
+
+@datasets_app.command("demos")
+@friendly
+def datasets_demos(
+    task: str = typer.Argument(..., help="Lift or Can (robosuite)."),
+    proficiency: str = typer.Option("proficient", help="proficient (one careful operator) or "
+                                    "mixed (three operators of different skill)."),
+    episodes: int = typer.Option(200, help="Demonstrations to record."),
+    seed: int = typer.Option(0, help="Seed of the object placements and the noise."),
+    dataset_id: str = typer.Option(None, "--id", help="Minari id (default: "
+                                   "oppo-sb/<task>/<proficiency>-v0)."),
+) -> None:
+    """Record scripted Lift / Can demonstrations as a Minari dataset (needs robosuite)."""
+    from oppo_sb.envs.demos import record_demos
+
+    if task not in ("Lift", "Can"):
+        raise OPPOError(f"unknown manipulation task {task!r}; choose Lift or Can")
+    dataset = record_demos(task, episodes, proficiency, seed, dataset_id)
+    returns = [float(e.rewards.sum()) for e in dataset.iterate_episodes()]
+    success = json.loads(dataset.storage.metadata["description"].split(": ", 1)[1])["success"]
+    console.print(f"built {dataset.id}: {dataset.total_episodes} episodes, "
+                  f"{dataset.total_steps} steps, success {np.mean(success):.0%}, return "
+                  f"{np.mean(returns):.1f} +- {np.std(returns):.1f}")
 
 
 @datasets_app.command("import-robomimic")

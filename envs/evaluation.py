@@ -23,11 +23,25 @@ def make_vec_env(env_id: str, n_envs: int) -> Any:
 def evaluate_returns(model: Any, env_id: str, episodes: int, seed: int,
                      n_envs: int = 4) -> np.ndarray:
     """Return of each of ``episodes`` episodes (deterministic actions, seeded envs)."""
-    venv = make_vec_env(env_id, min(episodes, n_envs))
-    venv.seed(seed)
+    return evaluate_episodes(model, env_id, episodes, seed, n_envs)[0]
+
+
+def evaluate_episodes(model: Any, env_id: str, episodes: int, seed: int, n_envs: int = 4
+                      ) -> tuple[np.ndarray, np.ndarray | None]:
+    """(returns, successes) of ``episodes`` episodes; successes are read from the final
+    ``info["is_success"]`` (SB3's convention) and are None for envs that do not set it."""
     from stable_baselines3.common.evaluation import evaluate_policy
 
+    venv = make_vec_env(env_id, min(episodes, n_envs))
+    venv.seed(seed)
+    successes: list[bool] = []
+
+    def record(local: dict[str, Any], _: dict[str, Any]) -> None:
+        if local["done"] and "is_success" in local["info"]:
+            successes.append(bool(local["info"]["is_success"]))
+
     returns, _ = evaluate_policy(model, venv, n_eval_episodes=episodes,
-                                 return_episode_rewards=True)
+                                 return_episode_rewards=True, callback=record)
     venv.close()
-    return np.asarray(returns, dtype=np.float64)
+    rate = np.asarray(successes[:episodes], dtype=bool) if successes else None
+    return np.asarray(returns, dtype=np.float64), rate

@@ -4,12 +4,14 @@ Registered as ``oppo_sb/Lift-v0`` and ``oppo_sb/Can-v0`` when ``oppo_sb.envs`` i
 ``gymnasium.make`` needs robosuite 1.5.2 (see the README for its install command).
 
 Observations follow robomimic's low-dimensional layout, concatenated in this order:
-``object`` (robosuite's object-state), ``robot0_eef_pos``, ``robot0_eef_quat``,
+``object`` (see :data:`OBJECT_KEYS`), ``robot0_eef_pos``, ``robot0_eef_quat``,
 ``robot0_gripper_qpos``; so datasets imported from robomimic's HDF5 files and rollouts of
 these envs line up. Actions are robosuite's default Panda controller (end-effector deltas,
 rotation deltas, gripper), in [-1, 1]^7. The reward is robosuite's shaped task progress in
-[0, 1] (1 once the task is solved), ``info["success"]`` says whether it is, and reaching the
-horizon is ``truncated``; the task never ``terminates``.
+[0, 1] (1 once the task is solved), ``info["success"]`` says whether it is now and
+``info["is_success"]`` whether it was at any step of the episode (the key SB3's
+``EvalCallback`` reads for its success rate); reaching the horizon is ``truncated``; the
+task never ``terminates``.
 """
 
 from __future__ import annotations
@@ -28,6 +30,10 @@ OBS_KEYS = ("object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"
 """robomimic's low-dimensional observation keys, in the order they are concatenated."""
 TASKS = {"Lift": "Lift", "Can": "PickPlaceCan"}
 """Our names -> robosuite environment names."""
+OBJECT_KEYS = {"Lift": ("cube_pos", "cube_quat", "gripper_to_cube_pos"),
+               "Can": ("Can_pos", "Can_quat", "Can_to_robot0_eef_pos", "Can_to_robot0_eef_quat")}
+"""robosuite observables that make up robomimic's ``object`` vector, in its order (robosuite
+1.5's own ``object-state`` orders Can's differently), so the object's position comes first."""
 OBS_SIZES = {"Lift": 19, "Can": 23}
 """Observation sizes: object-state (10 for Lift's cube, 14 for the can) + 3 + 4 + 2."""
 HORIZON = 400
@@ -77,13 +83,14 @@ class ManipulationEnv(gym.Env[np.ndarray, np.ndarray]):
         low, high = self._env.action_spec
         self._low, self._high = low, high
         self.action_space = gym.spaces.Box(low.astype(np.float32), high.astype(np.float32))
+        self._object_keys = OBJECT_KEYS[task]
+        self._succeeded = False
         size = len(self._flatten(self._env.reset()))
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (size,), np.float32)
 
-    @staticmethod
-    def _flatten(obs: dict[str, np.ndarray]) -> np.ndarray:
-        parts = [obs["object-state"], obs["robot0_eef_pos"], obs["robot0_eef_quat"],
-                 obs["robot0_gripper_qpos"]]
+    def _flatten(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        parts = [*(obs[k] for k in self._object_keys), obs["robot0_eef_pos"],
+                 obs["robot0_eef_quat"], obs["robot0_gripper_qpos"]]
         return np.concatenate(parts).astype(np.float32)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -93,13 +100,16 @@ class ManipulationEnv(gym.Env[np.ndarray, np.ndarray]):
             # robosuite's object placement draws from this generator (shared by reference)
             self._env.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state
         obs = self._env.reset()
-        return self._flatten(obs), {"success": False}
+        self._succeeded = False
+        return self._flatten(obs), {"success": False, "is_success": False}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         action = np.clip(np.asarray(action, np.float64), self._low, self._high)
         obs, reward, _, _ = self._env.step(action)
         success = bool(self._env._check_success())
-        return self._flatten(obs), float(reward), False, False, {"success": success}
+        self._succeeded = self._succeeded or success
+        info = {"success": success, "is_success": self._succeeded}
+        return self._flatten(obs), float(reward), False, False, info
 
     @property
     def sim(self) -> Any:

@@ -62,3 +62,27 @@ def test_horizon_truncates_and_success_is_reported():
         assert not terminated and info["success"] is False and 0 <= reward <= 1
         truncations.append(truncated)
     assert truncations == [False] * 29 + [True]
+
+
+@needs_robosuite
+def test_scripted_lift_demos_depend_on_proficiency():
+    from oppo_sb.envs.demos import scripted_demos
+
+    proficient = scripted_demos("Lift", 3, "proficient", seed=0)
+    mixed = scripted_demos("Lift", 6, "mixed", seed=0)
+    assert all(proficient["success"])  # measured: 6 of 6 with seed 0
+    assert np.mean(mixed["success"]) < 1.0  # the noisier operators fail some
+    assert mixed["skills"][:3] == [0.05, 0.3, 0.8]
+    for obs, act in zip(proficient["observations"], proficient["actions"], strict=True):
+        assert len(obs) == len(act) + 1 and np.abs(act).max() <= 1
+
+
+@needs_robosuite
+def test_scripted_can_demo_succeeds_and_records(minari_store):
+    from typer.testing import CliRunner
+
+    from oppo_sb.cli.main import app
+
+    out = CliRunner().invoke(app, ["datasets", "demos", "Can", "--episodes", "1"])
+    assert out.exit_code == 0, out.output
+    assert "oppo-sb/can/proficient-v0: 1 episodes" in out.output and "success 100%" in out.output

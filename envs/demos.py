@@ -1,0 +1,138 @@
+"""Scripted demonstrations for Lift and Can, with a proficiency setting.
+
+robomimic's human datasets cannot be downloaded here, so a waypoint demonstrator stands in
+for its operators: it moves the end effector above the object, descends, closes the gripper,
+lifts, and (Can) carries the can over its bin and lets go. An operator's skill is the
+standard deviation of Gaussian noise added to every action:
+
+- ``proficient``: one operator, noise 0.05 (robomimic's "PH", one proficient human);
+- ``mixed``: three operators, noise 0.05 / 0.3 / 0.8, in equal shares (robomimic's "MH",
+  several operators of mixed skill); each episode records its operator in ``skills``.
+
+An episode ends 10 steps after the first success or at the horizon.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+
+from oppo_sb.errors import OPPOError
+
+PROFICIENCY = {"proficient": (0.05,), "mixed": (0.05, 0.3, 0.8)}
+GAIN = 10.0
+"""Proportional gain from position error (m) to the controller's [-1, 1] delta action."""
+
+
+class Waypoints:
+    """The demonstrator's state machine for one episode."""
+
+    def __init__(self, task: str, env: Any) -> None:
+        self.task = task
+        self.env = env.unwrapped
+        self.phase, self.steps_in_phase = 0, 0
+        self.anchor = np.zeros(3)
+        inner = self.env.robosuite_env
+        self.goal = (inner.target_bin_placements[inner.object_id].copy() if task == "Can"
+                     else np.zeros(3))
+        self.carry_height = inner.bin2_pos[2] + 0.25 if task == "Can" else None
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        obj = obs[0:3]
+        eef = obs[-9:-6]  # robot0_eef_pos sits before the quaternion and the gripper
+        phase = self.phase
+        if phase == 0:  # above the object, open
+            target, grip, done = obj + np.array([0.0, 0.0, 0.08]), -1.0, 0.02
+        elif phase == 1:  # down to it
+            target, grip, done = obj + np.array([0.0, 0.0, -0.005]), -1.0, 0.01
+        elif phase == 2:  # close
+            target, grip, done = eef, 1.0, None
+        elif phase == 3:  # lift
+            height = self.carry_height if self.carry_height is not None else self.anchor[2] + 0.25
+            target, grip, done = np.array([*self.anchor[:2], height]), 1.0, 0.03
+        else:  # Can: over the bin, then let go
+            target, grip, done = np.array([*self.goal[:2], self.carry_height]), 1.0, 0.02
+            if phase == 5:
+                grip = -1.0
+        error = target - eef
+        action = np.zeros(7)
+        action[:3] = np.clip(GAIN * error, -1, 1)
+        action[6] = grip
+        self.steps_in_phase += 1
+        reached = bool(done is not None and np.linalg.norm(error) < done)
+        if phase == 1 and self.steps_in_phase > 40:
+            reached = True
+        if phase == 2 and self.steps_in_phase >= 10:
+            reached, self.anchor = True, obj.copy()
+        if phase == 3 and self.task == "Lift":
+            reached = False  # Lift ends when the cube is up
+        if phase == 4 and (reached or self.steps_in_phase > 150):
+            reached = True
+        if reached and phase < 5:
+            self.phase, self.steps_in_phase = phase + 1, 0
+        return action
+
+
+def scripted_demos(task: str, episodes: int, proficiency: str = "proficient", seed: int = 0,
+                   env: Any = None) -> dict[str, list[Any]]:
+    """Roll out the demonstrator. Returns Minari-style per-episode lists ``observations``
+    (T+1, S), ``actions`` (T, 7), ``rewards`` (T,), plus ``success`` and ``skills`` (the
+    operator's noise)."""
+    import gymnasium as gym
+
+    if proficiency not in PROFICIENCY:
+        raise OPPOError(f"unknown proficiency {proficiency!r}; choose "
+                        f"{' or '.join(PROFICIENCY)}")
+    if env is None:
+        env = gym.make(f"oppo_sb/{task}-v0")
+    rng = np.random.default_rng(seed)
+    operators = PROFICIENCY[proficiency]
+    out: dict[str, list[Any]] = {"observations": [], "actions": [], "rewards": [],
+                                 "success": [], "skills": []}
+    for k in range(episodes):
+        noise = operators[k % len(operators)]
+        obs, _ = env.reset(seed=seed * 100_003 + k)
+        script = Waypoints(task, env)
+        observations, actions, rewards = [obs], [], []
+        first_success, done = None, False
+        while not done:
+            action = script.act(obs)
+            action[:6] += noise * rng.normal(size=6)  # the gripper command stays clean
+            action = np.clip(action, -1, 1)
+            obs, reward, terminated, truncated, info = env.step(action)
+            observations.append(obs)
+            actions.append(action.astype(np.float32))
+            rewards.append(float(reward))
+            if info["success"] and first_success is None:
+                first_success = len(actions)
+            done = terminated or truncated or (
+                first_success is not None and len(actions) >= first_success + 10)
+        out["observations"].append(np.asarray(observations, np.float32))
+        out["actions"].append(np.asarray(actions))
+        out["rewards"].append(np.asarray(rewards))
+        out["success"].append(first_success is not None)
+        out["skills"].append(noise)
+    return out
+
+
+def record_demos(task: str, episodes: int, proficiency: str = "proficient", seed: int = 0,
+                 dataset_id: str | None = None) -> Any:
+    """Collect :func:`scripted_demos` and write them as Minari dataset ``dataset_id``
+    (default ``oppo-sb/<task>/<proficiency>-v0``); the description lists each episode's
+    success and operator noise."""
+    import gymnasium as gym
+
+    from oppo_sb.envs.recording import write_minari
+
+    dataset_id = dataset_id or f"oppo-sb/{task.lower()}/{proficiency}-v0"
+    env = gym.make(f"oppo_sb/{task}-v0")
+    demos = scripted_demos(task, episodes, proficiency, seed, env=env)
+    summary = {"proficiency": proficiency, "seed": seed,
+               "success": [bool(x) for x in demos["success"]],
+               "operator_noise": [float(x) for x in demos["skills"]]}
+    return write_minari(dataset_id, demos["observations"], demos["actions"], demos["rewards"],
+                        env=env, algorithm_name="scripted waypoint demonstrator",
+                        author="oppo-sb", description=f"Scripted {task} demonstrations "
+                        f"(oppo_sb.envs.demos): {json.dumps(summary)}")
