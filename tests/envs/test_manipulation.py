@@ -86,3 +86,24 @@ def test_scripted_can_demo_succeeds_and_records(minari_store):
     out = CliRunner().invoke(app, ["datasets", "demos", "Can", "--episodes", "1"])
     assert out.exit_code == 0, out.output
     assert "oppo-sb/can/proficient-v0: 1 episodes" in out.output and "success 100%" in out.output
+
+
+@needs_robosuite
+def test_lift_end_to_end_through_the_cli(tmp_path, minari_store):
+    """Demonstrations -> scripted labels (task progress) -> OPPO -> success rate."""
+    from typer.testing import CliRunner
+
+    from oppo_sb.cli.main import app
+
+    runner = CliRunner()
+    steps = [("datasets", "demos", "Lift", "--proficiency", "mixed", "--episodes", "4"),
+             ("label", "minari:oppo-sb/lift/mixed-v0", "--queries", "40", "--segment-len",
+              "10", "-o", str(tmp_path / "prefs")),
+             ("train", "--dataset", "minari:oppo-sb/lift/mixed-v0", "-p", str(tmp_path / "prefs"),
+              "--steps", "10", "-o", str(tmp_path / "lift.zip"), "--eval-episodes", "1",
+              "--context-len", "5", "--n-layer", "1", "--embed-dim", "16", "--z-dim", "4",
+              "--batch-size", "8", "--pref-batch-size", "8", "--max-timestep", "512")]
+    for args in steps:
+        out = runner.invoke(app, list(args))
+        assert out.exit_code == 0, out.output
+    assert "success rate" in out.output and "policy under z*" in out.output
