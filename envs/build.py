@@ -113,8 +113,9 @@ def rollouts(env_id: str, act: Callable[[np.ndarray], np.ndarray], seed: int,
              ) -> list[dict[str, np.ndarray]]:
     """Complete episodes of ``n_envs`` envs stepped together, ``act`` mapping a batch of
     observations to a batch of actions. Episode k starts from ``reset(seed=seed + k)``; no
-    episode starts once those finished total ``steps`` steps and number ``episodes``, and
-    the ones under way are played to the end (so short episodes are not favoured)."""
+    episode starts once those finished total ``steps`` steps and those finished or under way
+    number ``episodes``; the ones under way are played to the end (so short episodes are
+    not favoured)."""
     recorded: list[dict[str, np.ndarray]] = []
     envs = [EpisodeRecorder(make_env(env_id), recorded) for _ in range(n_envs)]
     started, total = 0, 0
@@ -131,7 +132,8 @@ def rollouts(env_id: str, act: Callable[[np.ndarray], np.ndarray], seed: int,
                 obs[i] = next_obs
                 continue
             total += len(recorded[-1]["actions"])
-            if total < steps or len(recorded) < episodes:
+            under_way = len(obs) - 1
+            if total < steps or len(recorded) + under_way < episodes:
                 obs[i] = envs[i].reset(seed=seed + started)[0]
                 started += 1
             else:

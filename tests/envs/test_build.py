@@ -104,3 +104,22 @@ def test_expert_and_medium_expert_with_a_larger_budget(built, tmp_path, monkeypa
 def test_expert_data_needs_an_expert_budget(tmp_path):
     with pytest.raises(OPPOError, match="expert_train_steps > 0"):
         Builder("pointgoal", TINY_BUDGET, workdir=tmp_path).build(["expert"])
+
+
+def test_batched_rollouts_are_seeded_and_complete():
+    import gymnasium as gym
+
+    from oppo_sb.envs.build import rollouts
+
+    rng = np.random.default_rng(0)
+    act = lambda obs: rng.uniform(-1, 1, (len(obs), 2))  # noqa: E731
+    episodes = rollouts("oppo_sb/PointGoal-v0", act, seed=50, steps=300, n_envs=4)
+    env = gym.make("oppo_sb/PointGoal-v0")
+    starts = {tuple(env.reset(seed=50 + k)[0]) for k in range(len(episodes))}
+    assert {tuple(e["observations"][0]) for e in episodes} == starts  # seeds 50, 51, ...
+    lengths = [len(e["actions"]) for e in episodes]
+    assert sum(lengths) >= 300 and sum(lengths[:-4]) < 300  # at most the 4 under way extra
+    for e in episodes:
+        assert len(e["observations"]) == len(e["actions"]) + 1 == len(e["rewards"]) + 1
+    exact = rollouts("oppo_sb/PointGoal-v0", act, seed=7, episodes=3, n_envs=3)
+    assert len(exact) == 3
