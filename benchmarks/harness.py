@@ -145,7 +145,7 @@ def job_oppo(spec: dict[str, Any]) -> list[dict[str, Any]]:
     from oppo_sb import OPPO, OPPOConfig
     from oppo_sb.analysis import plot_z_space, z_space
     from oppo_sb.data import as_trajectory_dataset
-    from oppo_sb.envs.evaluation import evaluate_returns
+    from oppo_sb.envs.evaluation import evaluate_episodes, evaluate_returns
 
     data = as_trajectory_dataset(f"minari:{spec['dataset']}")
     prefs = preferences_for(spec, data)
@@ -159,9 +159,12 @@ def job_oppo(spec: dict[str, Any]) -> list[dict[str, Any]]:
     model.save(RUNS / spec["dataset"] / f"{name}-l{spec['labels']}-s{spec['seed']}-"
                f"{spec['steps']}-{spec['preset']}.zip")
     env_id = data.env_spec.id
-    rows = [_score_row(spec, spec["method"], evaluate_returns(
-        model, env_id, EVAL_EPISODES, EVAL_SEED, n_envs=EVAL_EPISODES).tolist(), wall,
-        data.ref_scores, config=config.to_dict())]
+    returns, successes = evaluate_episodes(model, env_id, EVAL_EPISODES, EVAL_SEED,
+                                           n_envs=EVAL_EPISODES)
+    extra: dict[str, Any] = {"config": config.to_dict()}
+    if successes is not None:
+        extra["success_rate"] = float(successes.mean())
+    rows = [_score_row(spec, spec["method"], returns.tolist(), wall, data.ref_scores, **extra)]
     if spec["method"] == "oppo" and not spec["variant"]:
         best, worst = data.extreme_segments(config.context_len)
         for label, segment in (("oppo@z_high", best), ("oppo@z_low", worst)):
@@ -285,8 +288,11 @@ def command_run(args: argparse.Namespace) -> None:
             return
         rows = json.loads(lines[-1])
         append_results(rows)
-        scores = ", ".join(f"{r['method']} {r['normalized']:.1f}" for r in rows
-                           if r.get("normalized") is not None and r["method"] != "zspace")
+        scores = ", ".join(
+            f"{r['method']} " + (f"{r['normalized']:.1f}" if r.get("normalized") is not None
+                                 else f"return {r['score']:.1f}")
+            + (f" success {r['success_rate']:.0%}" if "success_rate" in r else "")
+            for r in rows if r["method"] != "zspace")
         print(f"done {label} in {time.perf_counter() - started:.0f}s: {scores}", flush=True)
 
     with ThreadPoolExecutor(args.jobs) as pool:

@@ -114,8 +114,30 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str) -> list[
     return out
 
 
+def manipulation_section(rows: list[dict[str, Any]]) -> list[str]:
+    """Success rates on the robosuite tasks (no D4RL-style normalisation exists there)."""
+    out = ["## Manipulation: success rate of the policy under z*", ""]
+    keys = sorted({(r["dataset"], r["steps"], r["preset"], r["labels"]) for r in rows})
+    body = []
+    for dataset, steps, preset, labels in keys:
+        group = [r for r in rows if (r["dataset"], r["steps"], r["preset"], r["labels"])
+                 == (dataset, steps, preset, labels)]
+        rates = [r["success_rate"] for r in group]
+        body.append([dataset, str(steps), preset, str(labels),
+                     f"{100 * np.mean(rates):.0f}%" + (f" +- {100 * np.std(rates):.0f}"
+                                                       if len(rates) > 1 else ""),
+                     str(len(rates)), f"{np.mean([r['score'] for r in group]):.1f}"])
+    out.extend(markdown(["dataset", "steps", "preset", "labels", "success", "seeds",
+                         "return"], body))
+    out.extend(["", "Produced by:", "", *commands(rows), ""])
+    return out
+
+
 def write_tables(rows: list[dict[str, Any]], path: Path) -> None:
     groups: dict[tuple[int, str], list[dict[str, Any]]] = defaultdict(list)
+    manipulation = [r for r in rows if "success_rate" in r]
+    robot_data = {r["dataset"] for r in manipulation}
+    rows = [r for r in rows if r["dataset"] not in robot_data]
     for r in rows:
         groups[(r["steps"], r["preset"])].append(r)
     machines = sorted({r["machine"] for r in rows})
@@ -127,6 +149,8 @@ def write_tables(rows: list[dict[str, Any]], path: Path) -> None:
              "Machine: " + "; ".join(machines) if machines else "No results yet.", ""]
     for (steps, preset), group in sorted(groups.items()):
         lines.extend(budget_section(group, steps, preset))
+    if manipulation:
+        lines.extend(manipulation_section(manipulation))
     notes = path.with_name("RESULTS_NOTES.md")
     if notes.exists():
         lines.extend(["## Reading these numbers", "", notes.read_text().strip(), ""])

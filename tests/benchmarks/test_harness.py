@@ -78,3 +78,14 @@ def test_unknown_method_is_refused(bad, tmp_path, monkeypatch):
                                       str(tmp_path / "r.jsonl")])
     with pytest.raises(SystemExit, match="unknown method"):
         harness.main()
+
+
+def test_manipulation_rows_get_a_success_table(tmp_path):
+    rows = [{**_row("oppo", s, None, dataset="oppo-sb/lift/mixed-v0"), "success_rate": rate,
+             "score": 20.0} for s, rate in enumerate((0.5, 0.7))]
+    rows.append({**_row("oppo@z_low", 0, None, dataset="oppo-sb/lift/mixed-v0"), "score": 3.0})
+    out = tmp_path / "RESULTS.md"
+    tables.write_tables([*rows, _row("oppo", 0, 50.0)], out)
+    text = out.read_text()
+    assert "| oppo-sb/lift/mixed-v0 | 1000 | cpu | 1000 | 60% +- 10 | 2 | 20.0 |" in text
+    assert "lift" not in text.split("## Manipulation")[0]  # kept out of the D4RL tables
