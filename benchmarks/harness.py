@@ -106,6 +106,11 @@ def oppo_config(spec: dict[str, Any]) -> dict[str, Any]:
     return values
 
 
+def slug(dataset: str) -> str:
+    """A dataset alias or Minari id as one file-name component."""
+    return dataset.replace("/", "_")
+
+
 def _threads(count: int) -> None:
     import torch
 
@@ -117,7 +122,7 @@ def preferences_for(spec: dict[str, Any], data: Any) -> Any:
     """The scripted labels every method of this (dataset, labels, seed) shares."""
     from oppo_sb import PreferenceSet, scripted_preferences
 
-    path = RUNS / "prefs" / f"{spec['dataset']}-l{spec['labels']}-s{spec['seed']}.zip"
+    path = RUNS / "prefs" / f"{slug(spec['dataset'])}-l{spec['labels']}-s{spec['seed']}.zip"
     if path.exists():
         return PreferenceSet.load(path)
     prefs = scripted_preferences(data, spec["labels"], spec["segment_len"], seed=spec["seed"])
@@ -156,7 +161,7 @@ def job_oppo(spec: dict[str, Any]) -> list[dict[str, Any]]:
     model.learn(data, prefs, spec["steps"], log_interval=0)
     wall = time.perf_counter() - started
     name = f"{spec['method']}{'[' + spec['variant'] + ']' if spec['variant'] else ''}"
-    model.save(RUNS / spec["dataset"] / f"{name}-l{spec['labels']}-s{spec['seed']}-"
+    model.save(RUNS / slug(spec["dataset"]) / f"{name}-l{spec['labels']}-s{spec['seed']}-"
                f"{spec['steps']}-{spec['preset']}.zip")
     env_id = data.env_spec.id
     returns, successes = evaluate_episodes(model, env_id, EVAL_EPISODES, EVAL_SEED,
@@ -175,7 +180,7 @@ def job_oppo(spec: dict[str, Any]) -> list[dict[str, Any]]:
         if spec["seed"] == 0:
             space = z_space(model, data, segments=1000, seed=0)
             FIGURES.mkdir(exist_ok=True)
-            figure = FIGURES / f"zspace-{spec['dataset']}-l{spec['labels']}.png"
+            figure = FIGURES / f"zspace-{slug(spec['dataset'])}-l{spec['labels']}.png"
             try:
                 plot_z_space(space, figure, title=f"{spec['dataset']}: z* among 1000 windows")
             except Exception as exc:  # matplotlib missing: keep the numbers
@@ -229,7 +234,7 @@ def relabelled(spec: dict[str, Any], dataset_id: str) -> tuple[str, dict[str, An
 
     base = dataset_id.rsplit("-v", 1)[0]
     target = f"{base}-rpsi-l{spec['labels']}-s{spec['seed']}-v0"
-    model_file = RUNS / spec["dataset"] / f"reward-l{spec['labels']}-s{spec['seed']}.zip"
+    model_file = RUNS / slug(spec["dataset"]) / f"reward-l{spec['labels']}-s{spec['seed']}.zip"
     if target in minari.list_local_datasets() and model_file.exists():
         return target, {"reward_model": RewardModel.load(model_file, device="cpu").metrics}
     data = as_trajectory_dataset(f"minari:{dataset_id}")
