@@ -74,6 +74,28 @@ def rollout_returns(policy: Any, env: Any, episodes: int, seed: int, stateful: b
     return returns
 
 
+def load(dataset_id: str) -> tuple[Any, Any]:
+    """d3rlpy's MDPDataset and a fresh env for a Minari dataset.
+
+    Not d3rlpy.datasets.get_minari: in d3rlpy 2.8.1 it concatenates each episode's T+1
+    observations with its T actions, so from the second episode on every observation is
+    paired with another step's action. Here the final observation of each episode is dropped.
+    """
+    import d3rlpy
+    import gymnasium as gym
+    import minari
+
+    source = minari.load_dataset(dataset_id)
+    episodes = list(source.iterate_episodes())
+    dataset = d3rlpy.dataset.MDPDataset(
+        observations=np.concatenate([e.observations[:-1] for e in episodes]),
+        actions=np.concatenate([e.actions for e in episodes]),
+        rewards=np.concatenate([e.rewards for e in episodes]),
+        terminals=np.concatenate([e.terminations for e in episodes]),
+        timeouts=np.concatenate([e.truncations for e in episodes]))
+    return dataset, gym.make(source.spec.env_spec.id)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("algo", choices=("iql", "bc", "dt"))
@@ -92,12 +114,9 @@ def main() -> None:
 
     warnings.filterwarnings("ignore")
     import d3rlpy
-    import gymnasium as gym
-    from d3rlpy.datasets import get_minari
 
     d3rlpy.seed(args.seed)
-    dataset, env = get_minari(args.dataset)
-    env = gym.make(env.spec.id)  # a fresh env, no render mode
+    dataset, env = load(args.dataset)
     algo = build(args.algo, args)
     started = time.perf_counter()
     common = {"n_steps": args.steps, "n_steps_per_epoch": args.steps, "show_progress": False,

@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Check that a dataset built by oppo-sb reads in another Minari consumer, d3rlpy, without
 # conversion. d3rlpy pins gymnasium 1.0, so it gets its own virtual environment here
-# (.venv-d3rlpy) instead of loosening the project's pins.
+# (.venv-d3rlpy) instead of loosening the project's pins. Counts only: d3rlpy 2.8.1's
+# get_minari misaligns observations and actions after the first episode (it keeps Minari's
+# T+1 observations per episode); benchmarks/d3rlpy_baselines.py builds the MDPDataset itself.
 #
 #   bash benchmarks/minari_consumers.sh oppo-sb/hopper/medium-replay-v0
 set -euo pipefail
