@@ -183,12 +183,15 @@ def job_oppo(spec: dict[str, Any]) -> list[dict[str, Any]]:
             figure = FIGURES / f"zspace-{slug(spec['dataset'])}-l{spec['labels']}.png"
             try:
                 plot_z_space(space, figure, title=f"{spec['dataset']}: z* among 1000 windows")
+                picture: str | None = str(figure.relative_to(HERE))
             except Exception as exc:  # matplotlib missing: keep the numbers
                 print(f"no figure: {exc}", file=sys.stderr)
-            rows.append({**rows[0], "method": "zspace", "percentile": space.percentile,
+                picture = None
+            base = {k: v for k, v in rows[0].items() if k != "success_rate"}
+            rows.append({**base, "method": "zspace", "percentile": space.percentile,
                          "near_return": space.near_return(),
                          "mean_window_return": float(space.returns.mean()),
-                         "figure": str(figure.relative_to(HERE))})
+                         "figure": picture})
     return rows
 
 

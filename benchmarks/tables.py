@@ -109,7 +109,7 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str) -> list[
              "picture"],
             [[r["dataset"], str(r["labels"]), f"{r['percentile']:.0f}",
               f"{r['near_return']:.1f}", f"{r['mean_window_return']:.1f}",
-              f"[png]({r['figure']})"] for r in spaces]))
+              f"[png]({r['figure']})" if r.get("figure") else "-"] for r in spaces]))
         out.append("")
     return out
 
@@ -135,7 +135,7 @@ def manipulation_section(rows: list[dict[str, Any]]) -> list[str]:
 
 def write_tables(rows: list[dict[str, Any]], path: Path) -> None:
     groups: dict[tuple[int, str], list[dict[str, Any]]] = defaultdict(list)
-    manipulation = [r for r in rows if "success_rate" in r]
+    manipulation = [r for r in rows if "success_rate" in r and r["method"] == "oppo"]
     robot_data = {r["dataset"] for r in manipulation}
     rows = [r for r in rows if r["dataset"] not in robot_data]
     for r in rows:
