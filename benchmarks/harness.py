@@ -196,7 +196,7 @@ def job_oppo(spec: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 def job_d3rlpy(spec: dict[str, Any]) -> list[dict[str, Any]]:
-    from oppo_sb.data import load_minari
+    from oppo_sb.data import load_minari, minari_ref_scores
     from oppo_sb.datasets import resolve_dataset_id
 
     if not D3RLPY_PYTHON.exists():
@@ -220,11 +220,9 @@ def job_d3rlpy(spec: dict[str, Any]) -> list[dict[str, Any]]:
         tail = (done.stderr or done.stdout).strip().splitlines()[-1:]
         raise RuntimeError(f"{' '.join(cmd)} failed: {tail}")
     out = json.loads(lines[-1])
-    refs = load_minari(spec["dataset"]).storage.metadata
-    ref_scores = (refs["ref_min_score"], refs["ref_max_score"]) \
-        if refs.get("ref_min_score") is not None else None
     return [_score_row(spec, spec["method"], out["returns"], time.perf_counter() - started,
-                       ref_scores, train_wall_s=out["train_wall_s"], d3rlpy=out["d3rlpy"],
+                       minari_ref_scores(load_minari(spec["dataset"])),
+                       train_wall_s=out["train_wall_s"], d3rlpy=out["d3rlpy"],
                        target_return=out["target_return"], **extra)]
 
 

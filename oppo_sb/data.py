@@ -119,15 +119,9 @@ class TrajectoryDataset:
             actions.append(np.asarray(episode.actions))
             rewards.append(np.asarray(episode.rewards))
             ids.append(int(episode.id))
-        try:
-            env_spec = dataset.env_spec
-        except Exception:  # a dataset without a recorded environment
-            env_spec = None
-        meta = dataset.storage.metadata
-        refs = (meta.get("ref_min_score"), meta.get("ref_max_score"))
         return cls(observations, actions, rewards, ids, dataset_id=dataset.id,
-                   observation_space=obs_space, action_space=act_space, env_spec=env_spec,
-                   ref_scores=None if None in refs else (float(refs[0]), float(refs[1])))
+                   observation_space=obs_space, action_space=act_space,
+                   env_spec=minari_env_spec(dataset), ref_scores=minari_ref_scores(dataset))
 
     @property
     def num_episodes(self) -> int:
@@ -231,6 +225,21 @@ class TrajectoryDataset:
         cumulative = np.concatenate([[0.0], np.cumsum(self.rewards, dtype=np.float64)])
         first = self.offsets[positions] + starts
         return cumulative[first + lengths] - cumulative[first]
+
+
+def minari_env_spec(dataset: Any) -> Any:
+    """The EnvSpec a MinariDataset recorded, or None when it recorded none."""
+    try:
+        return dataset.env_spec
+    except Exception:  # a dataset without a recorded environment
+        return None
+
+
+def minari_ref_scores(dataset: Any) -> tuple[float, float] | None:
+    """A MinariDataset's (ref_min_score, ref_max_score), or None unless both are set."""
+    meta = dataset.storage.metadata
+    refs = (meta.get("ref_min_score"), meta.get("ref_max_score"))
+    return None if None in refs else (float(refs[0]), float(refs[1]))
 
 
 DEFAULT_DATASETS_PATH = os.path.join("~", ".minari", "datasets")

@@ -326,12 +326,8 @@ class OPPO:
 
     def _pair_segments(self, data: TrajectoryDataset, prefs: PreferenceSet,
                        rows: np.ndarray) -> tuple[TensorBatch, TensorBatch]:
-        width = int(prefs["length"].max())
-        lengths = prefs["length"][rows]
-        return tuple(  # type: ignore[return-value]
-            self._to_torch(data.gather(data.lookup(prefs[f"episode_id_{side}"][rows])[0],
-                                       prefs[f"start_{side}"][rows], lengths, width))
-            for side in ("i", "j"))
+        seg_i, seg_j = prefs.segments(data, rows)
+        return self._to_torch(seg_i), self._to_torch(seg_j)
 
     def _record_progress(self, val_prefs: PreferenceSet | None, data: TrajectoryDataset,
                          steps_per_second: float) -> None:

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from oppo_sb.data import TrajectoryDataset
+from oppo_sb.data import Batch, TrajectoryDataset
 from oppo_sb.errors import OPPOError
 
 FORMAT_NAME = "oppo-prefs"
@@ -158,6 +158,17 @@ class PreferenceSet:
                             "mark some rows as train")
         val = self.subset(held_out) if held_out.any() else None
         return self.subset(~held_out), val
+
+    def segments(self, dataset: TrajectoryDataset, rows: np.ndarray) -> tuple[Batch, Batch]:
+        """Both sides of pairs ``rows`` from ``dataset``, left-padded to the set's longest
+        segment (so batches of any rows have one width)."""
+        width = int(self.pairs["length"].max())
+        lengths = self.pairs["length"][rows]
+        side_i, side_j = (
+            dataset.gather(dataset.lookup(self.pairs[f"episode_id_{side}"][rows])[0],
+                           self.pairs[f"start_{side}"][rows], lengths, width)
+            for side in ("i", "j"))
+        return side_i, side_j
 
     def subset(self, rows: np.ndarray) -> PreferenceSet:
         return PreferenceSet({k: v[rows] for k, v in self.pairs.items()}, dict(self.metadata))

@@ -19,7 +19,13 @@ import torch
 from torch import nn
 
 from oppo_sb import __version__
-from oppo_sb.data import TrajectoryDataset, as_trajectory_dataset, load_minari
+from oppo_sb.data import (
+    TrajectoryDataset,
+    as_trajectory_dataset,
+    load_minari,
+    minari_env_spec,
+    minari_ref_scores,
+)
 from oppo_sb.errors import OPPOError
 from oppo_sb.preferences import PreferenceSet, as_preference_set
 from oppo_sb.save_util import read_model, write_model
@@ -74,11 +80,8 @@ class RewardModel:
 
     def _segment_returns(self, data: TrajectoryDataset, prefs: PreferenceSet, rows: np.ndarray
                          ) -> tuple[torch.Tensor, torch.Tensor]:
-        width = int(prefs["length"].max())
         out = []
-        for side in ("i", "j"):
-            batch = data.gather(data.lookup(prefs[f"episode_id_{side}"][rows])[0],
-                                prefs[f"start_{side}"][rows], prefs["length"][rows], width)
+        for batch in prefs.segments(data, rows):
             r = self._rewards(torch.as_tensor(batch.states, device=self.device),
                               torch.as_tensor(batch.actions, device=self.device))
             out.append((r * torch.as_tensor(batch.mask, device=self.device)).sum(-1))
@@ -191,14 +194,11 @@ class RewardModel:
             mean, std = flat.mean(), max(float(flat.std()), 1e-8)
             rewards = [(r - mean) / std for r in rewards]
         meta = source.storage.metadata
-        refs = {k: meta[k] for k in ("ref_min_score", "ref_max_score") if meta.get(k) is not None}
-        try:
-            env: Any = source.env_spec
-        except Exception:  # no recorded environment
-            env = None
+        scores = minari_ref_scores(source)
+        refs = {} if scores is None else {"ref_min_score": scores[0], "ref_max_score": scores[1]}
         return write_minari(
             output_id, [np.asarray(e.observations) for e in episodes],
-            [np.asarray(e.actions) for e in episodes], rewards, env=env,
+            [np.asarray(e.actions) for e in episodes], rewards, env=minari_env_spec(source),
             terminations=[np.asarray(e.terminations) for e in episodes],
             algorithm_name=meta.get("algorithm_name"), author="oppo-sb relabel",
             description=f"{source.id} with rewards from a Bradley-Terry reward model "
