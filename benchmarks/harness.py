@@ -231,10 +231,9 @@ def relabelled(spec: dict[str, Any], dataset_id: str) -> tuple[str, dict[str, An
     import minari
 
     from oppo_sb.data import as_trajectory_dataset
-    from oppo_sb.reward import RewardModel
+    from oppo_sb.reward import RewardModel, relabelled_id
 
-    base = dataset_id.rsplit("-v", 1)[0]
-    target = f"{base}-rpsi-l{spec['labels']}-s{spec['seed']}-v0"
+    target = relabelled_id(dataset_id, f"rpsi-l{spec['labels']}-s{spec['seed']}")
     model_file = RUNS / slug(spec["dataset"]) / f"reward-l{spec['labels']}-s{spec['seed']}.zip"
     if target in minari.list_local_datasets() and model_file.exists():
         return target, {"reward_model": RewardModel.load(model_file, device="cpu").metrics}

@@ -6,7 +6,6 @@ import ast
 import functools
 import inspect
 import itertools
-import json
 import sys
 import traceback
 from collections.abc import Callable
@@ -406,6 +405,9 @@ def relabel(
 
 # -------------------------------------------------------------------------------- datasets
 BUDGET = Budget()
+"""The builder's defaults, shown as the defaults of ``datasets build``."""
+
+
 @datasets_app.command("list")
 @friendly
 def datasets_list() -> None:
@@ -489,9 +491,9 @@ def datasets_demos(
 
     if task not in ("Lift", "Can"):
         raise OPPOError(f"unknown manipulation task {task!r}; choose Lift or Can")
-    dataset = record_demos(task, episodes, proficiency, seed, dataset_id)
+    dataset, summary = record_demos(task, episodes, proficiency, seed, dataset_id)
     returns = [float(e.rewards.sum()) for e in dataset.iterate_episodes()]
-    success = json.loads(dataset.storage.metadata["description"].split(": ", 1)[1])["success"]
+    success = summary["success"]
     console.print(f"built {dataset.id}: {dataset.total_episodes} episodes, "
                   f"{dataset.total_steps} steps, success {np.mean(success):.0%}, return "
                   f"{np.mean(returns):.1f} +- {np.std(returns):.1f}")

@@ -118,21 +118,24 @@ def scripted_demos(task: str, episodes: int, proficiency: str = "proficient", se
 
 
 def record_demos(task: str, episodes: int, proficiency: str = "proficient", seed: int = 0,
-                 dataset_id: str | None = None) -> Any:
+                 dataset_id: str | None = None) -> tuple[Any, dict[str, Any]]:
     """Collect :func:`scripted_demos` and write them as Minari dataset ``dataset_id``
-    (default ``oppo-sb/<task>/<proficiency>-v0``); the description lists each episode's
-    success and operator noise."""
+    (default ``oppo-sb/<task>/<proficiency>-v0``). Returns the dataset and a summary (each
+    episode's success and operator noise), which the dataset's description also holds."""
     import gymnasium as gym
 
-    from oppo_sb.envs.recording import write_minari
+    from oppo_sb.envs.recording import check_new_id, write_minari
 
     dataset_id = dataset_id or f"oppo-sb/{task.lower()}/{proficiency}-v0"
+    check_new_id(dataset_id)  # before minutes of simulation, not after
     env = gym.make(f"oppo_sb/{task}-v0")
     demos = scripted_demos(task, episodes, proficiency, seed, env=env)
     summary = {"proficiency": proficiency, "seed": seed,
                "success": [bool(x) for x in demos["success"]],
                "operator_noise": [float(x) for x in demos["skills"]]}
-    return write_minari(dataset_id, demos["observations"], demos["actions"], demos["rewards"],
-                        env=env, algorithm_name="scripted waypoint demonstrator",
-                        author="oppo-sb", description=f"Scripted {task} demonstrations "
-                        f"(oppo_sb.envs.demos): {json.dumps(summary)}")
+    dataset = write_minari(dataset_id, demos["observations"], demos["actions"],
+                           demos["rewards"], env=env,
+                           algorithm_name="scripted waypoint demonstrator", author="oppo-sb",
+                           description=f"Scripted {task} demonstrations (oppo_sb.envs.demos): "
+                                       f"{json.dumps(summary)}")
+    return dataset, summary

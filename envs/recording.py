@@ -23,6 +23,15 @@ class _Described(gym.Env[np.ndarray, np.ndarray]):
         self.action_space = action_space
 
 
+def check_new_id(dataset_id: str) -> None:
+    """Refuse an id the local Minari store already holds (call it before costly work)."""
+    import minari
+
+    if dataset_id in minari.list_local_datasets():
+        raise OPPOError(f"dataset {dataset_id!r} already exists locally; delete it with "
+                        f"'minari delete {dataset_id}' or choose another id")
+
+
 def write_minari(dataset_id: str, observations: Sequence[np.ndarray],
                  actions: Sequence[np.ndarray], rewards: Sequence[np.ndarray],
                  env: Any, terminations: Sequence[np.ndarray] | None = None,
@@ -42,9 +51,7 @@ def write_minari(dataset_id: str, observations: Sequence[np.ndarray],
     import minari
     from minari.data_collector.episode_buffer import EpisodeBuffer
 
-    if dataset_id in minari.list_local_datasets():
-        raise OPPOError(f"dataset {dataset_id!r} already exists locally; delete it with "
-                        f"'minari delete {dataset_id}' or choose another id")
+    check_new_id(dataset_id)
     buffers = []
     for k, (obs, act, rew) in enumerate(zip(observations, actions, rewards, strict=True)):
         steps = len(act)

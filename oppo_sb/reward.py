@@ -232,7 +232,7 @@ class RewardModel:
         return model
 
 
-def relabelled_id(dataset_id: str) -> str:
-    """``ns/name-v0`` -> ``ns/name-rpsi-v0`` (the default id of a relabelled copy)."""
+def relabelled_id(dataset_id: str, tag: str = "rpsi") -> str:
+    """``ns/name-v0`` -> ``ns/name-<tag>-v0`` (the default id of a relabelled copy)."""
     match = re.fullmatch(r"(.+)-v(\d+)", dataset_id)
-    return f"{match.group(1)}-rpsi-v0" if match else f"{dataset_id}-rpsi-v0"
+    return f"{match.group(1) if match else dataset_id}-{tag}-v0"

@@ -107,3 +107,14 @@ def test_lift_end_to_end_through_the_cli(tmp_path, minari_store):
         out = runner.invoke(app, list(args))
         assert out.exit_code == 0, out.output
     assert "success rate" in out.output and "policy under z*" in out.output
+
+
+def test_demos_refuse_an_existing_id_before_simulating(minari_store, monkeypatch):
+    from oppo_sb.envs.demos import record_demos
+    from oppo_sb.envs.recording import write_minari
+
+    write_minari("oppo-sb/lift/taken-v0", [np.zeros((2, 2))], [np.zeros((1, 2))], [np.zeros(1)],
+                 env="oppo_sb/PointGoal-v0")
+    monkeypatch.setattr(gym, "make", lambda *a, **k: pytest.fail("simulated anyway"))
+    with pytest.raises(OPPOError, match="already exists locally"):
+        record_demos("Lift", 5, dataset_id="oppo-sb/lift/taken-v0")
