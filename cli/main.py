@@ -372,12 +372,15 @@ def relabel(
     """Two-step baseline: learn a Bradley-Terry reward from preferences and write a copy of
     the dataset whose rewards are the learned ones, for any offline RL library."""
     from oppo_sb.data import TrajectoryDataset, load_minari
-    from oppo_sb.reward import RewardModel
+    from oppo_sb.envs.recording import check_new_id
+    from oppo_sb.reward import RewardModel, relabelled_id
 
     if (preferences is None) == (reward_model is None):
         raise OPPOError("give either --preferences (train a reward model) or --reward-model "
                         "(use a trained one)")
     source = load_minari(dataset)
+    output_id = output_id or relabelled_id(source.id)
+    check_new_id(output_id)  # before training, not after
     if reward_model is not None:
         model = RewardModel.load(reward_model, device=device)
     else:

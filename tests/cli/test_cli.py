@@ -137,6 +137,10 @@ def test_relabel_trains_a_reward_model_then_reuses_it(tmp_path, store):
     r1, r2 = (np.concatenate([e.rewards for e in d.iterate_episodes()]) for d in (first, second))
     assert r1.min() == pytest.approx(0, abs=1e-6) and r1.max() == pytest.approx(1, abs=1e-6)
     np.testing.assert_allclose((r2 - r2.min()) / (r2.max() - r2.min()), r1, atol=1e-5)
+    taken = runner.invoke(app, ["relabel", "minari:pointgoal-medium", "-p", str(store / "prefs"),
+                                "--save-model", str(tmp_path / "r2.zip")])
+    assert taken.exit_code == 2 and "already exists" in taken.stderr
+    assert not (tmp_path / "r2.zip").exists()  # refused before training anything
     both = runner.invoke(app, ["relabel", "minari:pointgoal-medium", "-p", str(store / "prefs"),
                                "-m", str(tmp_path / "r.zip")])
     assert both.exit_code == 2 and "either --preferences" in both.stderr
