@@ -54,9 +54,21 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 # ------------------------------------------------------------------------------ run specs
+SEGMENT_LEN = 20
+"""Preference segment length unless --segment-len says otherwise (rows without the field
+were labelled with it)."""
+
+
 def run_key(spec: dict[str, Any]) -> tuple[Any, ...]:
     return (spec["method"], spec["dataset"], spec["seed"], spec["steps"], spec["labels"],
-            spec["variant"], spec["preset"])
+            spec["variant"], spec["preset"], spec.get("segment_len", SEGMENT_LEN))
+
+
+def label_tag(spec: dict[str, Any]) -> str:
+    """The labels' part of file names and dataset ids: count, seed and (when not the
+    default) segment length, so runs with other labels never reuse these."""
+    k = spec.get("segment_len", SEGMENT_LEN)
+    return f"l{spec['labels']}-s{spec['seed']}" + (f"-k{k}" if k != SEGMENT_LEN else "")
 
 
 def load_results(path: Path | None = None) -> list[dict[str, Any]]:
@@ -122,7 +134,7 @@ def preferences_for(spec: dict[str, Any], data: Any) -> Any:
     """The scripted labels every method of this (dataset, labels, seed) shares."""
     from oppo_sb import PreferenceSet, scripted_preferences
 
-    path = RUNS / "prefs" / f"{slug(spec['dataset'])}-l{spec['labels']}-s{spec['seed']}.zip"
+    path = RUNS / "prefs" / f"{slug(spec['dataset'])}-{label_tag(spec)}.zip"
     if path.exists():
         return PreferenceSet.load(path)
     prefs = scripted_preferences(data, spec["labels"], spec["segment_len"], seed=spec["seed"])
@@ -138,7 +150,8 @@ def _score_row(spec: dict[str, Any], method: str, returns: list[float], wall: fl
 
     mean, std = float(np.mean(returns)), float(np.std(returns))
     norm = normalized_score(mean, refs)
-    return {**{k: spec[k] for k in ("dataset", "seed", "steps", "labels", "variant", "preset")},
+    return {**{k: spec[k] for k in ("dataset", "seed", "steps", "labels", "variant", "preset",
+                                    "segment_len")},
             "method": method, "score": mean, "score_std": std, "normalized": norm,
             "normalized_std": None if refs is None else 100 * std / (refs[1] - refs[0]),
             "returns": [float(r) for r in returns], "wall_s": round(wall, 1),
@@ -161,7 +174,7 @@ def job_oppo(spec: dict[str, Any]) -> list[dict[str, Any]]:
     model.learn(data, prefs, spec["steps"], log_interval=0)
     wall = time.perf_counter() - started
     name = f"{spec['method']}{'[' + spec['variant'] + ']' if spec['variant'] else ''}"
-    model.save(RUNS / slug(spec["dataset"]) / f"{name}-l{spec['labels']}-s{spec['seed']}-"
+    model.save(RUNS / slug(spec["dataset"]) / f"{name}-{label_tag(spec)}-"
                f"{spec['steps']}-{spec['preset']}.zip")
     env_id = data.env_spec.id
     returns, successes = evaluate_episodes(model, env_id, EVAL_EPISODES, EVAL_SEED,
@@ -233,8 +246,8 @@ def relabelled(spec: dict[str, Any], dataset_id: str) -> tuple[str, dict[str, An
     from oppo_sb.data import as_trajectory_dataset
     from oppo_sb.reward import RewardModel, relabelled_id
 
-    target = relabelled_id(dataset_id, f"rpsi-l{spec['labels']}-s{spec['seed']}")
-    model_file = RUNS / slug(spec["dataset"]) / f"reward-l{spec['labels']}-s{spec['seed']}.zip"
+    target = relabelled_id(dataset_id, f"rpsi-{label_tag(spec)}")
+    model_file = RUNS / slug(spec["dataset"]) / f"reward-{label_tag(spec)}.zip"
     if target in minari.list_local_datasets() and model_file.exists():
         return target, {"reward_model": RewardModel.load(model_file, device="cpu").metrics}
     data = as_trajectory_dataset(f"minari:{dataset_id}")
@@ -318,7 +331,7 @@ def main() -> None:
     run.add_argument("--seeds", default="0,1,2")
     run.add_argument("--steps", type=int, default=5000, help="gradient steps, every method")
     run.add_argument("--labels", default="1000", help="scripted pairs (comma-separated)")
-    run.add_argument("--segment-len", type=int, default=20)
+    run.add_argument("--segment-len", type=int, default=SEGMENT_LEN)
     run.add_argument("--variant", action="append", help="OPPO config overrides k=v[,k=v]")
     run.add_argument("--preset", choices=tuple(PRESETS), default="cpu")
     run.add_argument("--jobs", type=int, default=1, help="runs at a time")

@@ -17,7 +17,8 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,7 +27,7 @@ import gymnasium as gym
 import numpy as np
 
 from oppo_sb.datasets import TASKS, Task, local_id
-from oppo_sb.envs.recording import write_minari
+from oppo_sb.envs.recording import check_new_id, write_minari
 from oppo_sb.errors import OPPOError
 
 
@@ -167,6 +168,20 @@ def _load_episodes(path: Path) -> list[dict[str, np.ndarray]]:
         return out
 
 
+@contextmanager
+def one_torch_thread() -> Iterator[None]:
+    """SAC's small nets run no faster on two threads, and the second one spins on a core
+    that other work could use."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 class Builder:
     """Trains the behaviour policy and writes the datasets of one task.
 
@@ -205,10 +220,14 @@ class Builder:
                 agent.load_replay_buffer(replay)
             return agent
         b = self.budget
+        # Two vector steps, then two updates: the same one update per n_envs env steps with
+        # half SB3's per-call overhead; fused Adam is about 15% faster per update on CPU.
         return SAC("MlpPolicy", env, learning_starts=b.learning_starts, batch_size=b.batch_size,
                    buffer_size=min(b.max_train_steps + b.expert_train_steps, 1_000_000),
-                   policy_kwargs={"net_arch": list(b.net_arch)}, seed=self.seed, device="cpu",
-                   verbose=0)
+                   train_freq=2, gradient_steps=2,
+                   policy_kwargs={"net_arch": list(b.net_arch),
+                                  "optimizer_kwargs": {"fused": True}},
+                   seed=self.seed, device="cpu", verbose=0)
 
     def _state(self) -> BuildState:
         path = self.workdir / "state.json"
@@ -238,6 +257,7 @@ class Builder:
                             seed=10_000 + self.seed, episodes=n, n_envs=n)
         return float(np.mean([e["rewards"].sum() for e in episodes]))
 
+    @one_torch_thread()
     def train_to_medium(self) -> tuple[Any, list[dict[str, np.ndarray]], BuildState]:
         """Train (or resume) SAC until its evaluation return reaches the medium target."""
         from stable_baselines3.common.vec_env import DummyVecEnv
@@ -271,10 +291,10 @@ class Builder:
         return agent, replay, state
 
     # ------------------------------------------------------------------------- datasets
+    @one_torch_thread()
     def build(self, kinds: Sequence[str] = ("medium", "medium-replay", "random")
               ) -> dict[str, Any]:
         """Write the requested datasets; returns them by kind as ``MinariDataset``s."""
-        import minari
 
         unknown = [k for k in kinds if k not in ("medium", "medium-replay", "random",
                                                  "expert", "medium-expert")]
@@ -282,11 +302,7 @@ class Builder:
             raise OPPOError(f"unknown dataset kind(s) {', '.join(unknown)}")
         if {"expert", "medium-expert"} & set(kinds) and self.budget.expert_train_steps <= 0:
             raise OPPOError("expert data needs a budget with expert_train_steps > 0")
-        existing = [local_id(self.task.name, k) for k in kinds
-                    if local_id(self.task.name, k) in minari.list_local_datasets()]
-        if existing:
-            raise OPPOError(f"{', '.join(existing)} already exist locally; delete them first "
-                            "(minari delete <id>)")
+        check_new_id(*(local_id(self.task.name, k) for k in kinds))
         env = make_env(self.task.env_id)
         n_envs = self.budget.n_envs
         episodes: dict[str, list[dict[str, np.ndarray]]] = {}

@@ -23,13 +23,15 @@ class _Described(gym.Env[np.ndarray, np.ndarray]):
         self.action_space = action_space
 
 
-def check_new_id(dataset_id: str) -> None:
-    """Refuse an id the local Minari store already holds (call it before costly work)."""
+def check_new_id(*dataset_ids: str) -> None:
+    """Refuse ids the local Minari store already holds (call it before costly work)."""
     import minari
 
-    if dataset_id in minari.list_local_datasets():
-        raise OPPOError(f"dataset {dataset_id!r} already exists locally; delete it with "
-                        f"'minari delete {dataset_id}' or choose another id")
+    taken = [i for i in dataset_ids if i in minari.list_local_datasets()]
+    if taken:
+        names = ", ".join(repr(i) for i in taken)
+        raise OPPOError(f"dataset {names} already exists locally; delete it with "
+                        f"'minari delete {' '.join(taken)}' or choose another id")
 
 
 def write_minari(dataset_id: str, observations: Sequence[np.ndarray],

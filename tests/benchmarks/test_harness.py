@@ -39,6 +39,14 @@ def test_results_append_and_skip(tmp_path, monkeypatch):
     assert harness.run_key(_row("oppo", 1, 0.0)) in {harness.run_key(r) for r in loaded}
 
 
+def test_segment_length_separates_runs_and_label_files():
+    default, longer = _row("oppo", 0, 0.0), {**_row("oppo", 0, 0.0), "segment_len": 50}
+    assert harness.run_key(default) == harness.run_key({**default, "segment_len": 20})
+    assert harness.run_key(default) != harness.run_key(longer)
+    assert harness.label_tag(default) == "l1000-s0"  # the files earlier runs wrote
+    assert harness.label_tag(longer) == "l1000-s0-k50"
+
+
 def test_config_layers_paper_preset_variant_and_budget():
     spec = {"dataset": "hopper-medium", "preset": "cpu", "steps": 1000, "method": "oppo-a",
             "variant": "z_dim=8,margin=2.0"}

@@ -101,6 +101,16 @@ def test_expert_and_medium_expert_with_a_larger_budget(built, tmp_path, monkeypa
     assert "expert_evaluation_return" in out["expert"].storage.metadata["description"]
 
 
+def test_a_build_refuses_ids_the_store_holds_before_training(built, monkeypatch):
+    _, _, _, root = built  # the fixture's store holds pointgoal medium, medium-replay, random
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root / "minari"))
+    again = Builder("pointgoal", TINY_BUDGET, seed=0, workdir=root / "fresh-work")
+    with pytest.raises(OPPOError, match="oppo-sb/pointgoal/medium-v0.*already exists.*"
+                                        "minari delete oppo-sb/pointgoal/medium-v0"):
+        again.build(["medium", "random"])
+    assert not (root / "fresh-work").exists()  # nothing trained
+
+
 def test_expert_data_needs_an_expert_budget(tmp_path):
     with pytest.raises(OPPOError, match="expert_train_steps > 0"):
         Builder("pointgoal", TINY_BUDGET, workdir=tmp_path).build(["expert"])
