@@ -434,24 +434,25 @@ def datasets_build(
                                  "builds medium, medium-replay, random) or an alias such as "
                                  "hopper-medium."),
     seed: int = typer.Option(0, help="Seed of the behaviour policy and rollouts."),
-    max_train_steps: int = typer.Option(BUDGET.max_train_steps, help="Give up if SAC is not "
-                                        "medium by then."),
+    algorithm: str = typer.Option(BUDGET.algorithm, help="Behaviour policy: ppo or sac "
+                                  "(SB3)."),
+    max_train_steps: int = typer.Option(BUDGET.max_train_steps, help="Give up if the behaviour "
+                                        "policy is not medium by then."),
     medium_steps: int = typer.Option(BUDGET.medium_steps, help="Steps of medium rollouts."),
     random_steps: int = typer.Option(BUDGET.random_steps, help="Steps of random rollouts."),
-    expert_train_steps: int = typer.Option(0, help="Extra SAC steps for expert data (0: no "
-                                           "expert / medium-expert)."),
+    expert_train_steps: int = typer.Option(0, help="Training steps after medium for expert "
+                                           "data (0: no expert / medium-expert)."),
     expert_steps: int = typer.Option(BUDGET.expert_steps, help="Steps of expert rollouts."),
-    eval_every: int = typer.Option(BUDGET.eval_every, help="Evaluate SAC this often."),
-    checkpoint_every: int = typer.Option(BUDGET.checkpoint_every, help="Checkpoint SAC and "
-                                         "its replay buffer this often."),
-    learning_starts: int = typer.Option(BUDGET.learning_starts, help="SAC's random warm-up "
-                                        "steps."),
-    net_arch: str = typer.Option(",".join(map(str, BUDGET.net_arch)), help="SAC hidden "
-                                 "layer sizes."),
-    n_envs: int = typer.Option(BUDGET.n_envs, help="Training envs stepped together (one SAC "
-                               "update per n_envs steps)."),
+    eval_every: int = typer.Option(BUDGET.eval_every, help="Evaluate the policy this often."),
+    checkpoint_every: int = typer.Option(BUDGET.checkpoint_every, help="Checkpoint the agent "
+                                         "this often."),
+    learning_starts: int = typer.Option(BUDGET.learning_starts, help="SAC only: random "
+                                        "warm-up steps."),
+    net_arch: str = typer.Option(",".join(map(str, BUDGET.net_arch)), help="Hidden layer "
+                                 "sizes."),
+    n_envs: int = typer.Option(BUDGET.n_envs, help="Training envs stepped together."),
 ) -> None:
-    """Build D4RL-style datasets locally (SB3 SAC trained to 'medium')."""
+    """Build D4RL-style datasets locally (an SB3 behaviour policy trained to 'medium')."""
     from oppo_sb.datasets import TASKS, parse_alias
     from oppo_sb.envs.build import Builder
 
@@ -471,7 +472,7 @@ def datasets_build(
                     random_steps=random_steps, expert_train_steps=expert_train_steps,
                     expert_steps=expert_steps, eval_every=eval_every,
                     checkpoint_every=checkpoint_every, learning_starts=learning_starts,
-                    net_arch=layers, n_envs=n_envs)
+                    net_arch=layers, n_envs=n_envs, algorithm=algorithm)
     builder = Builder(task, budget, seed=seed, progress=lambda m: console.print(m))
     for kind, dataset in builder.build(kinds).items():
         console.print(f"built {dataset.id}: {dataset.total_episodes} episodes, "

@@ -1,10 +1,11 @@
 """Build D4RL-style datasets locally: train a behaviour policy with SB3, stop at "medium".
 
-Recipe (D4RL's, Fu et al. 2020, on gymnasium's v5 MuJoCo tasks): SAC is trained until its
-deterministic evaluation return reaches ``medium_fraction`` of the way from D4RL's random
-to its expert score (1/3 by default). Then
-- ``medium``: rollouts of that policy (stochastic SAC actions), ``medium_steps`` steps;
-- ``medium-replay``: every complete episode the SAC agent played while training;
+Recipe (D4RL's, Fu et al. 2020, on gymnasium's v5 MuJoCo tasks): a behaviour policy (SB3's
+PPO with observation and reward normalisation by default, or SAC) is trained until the mean
+return of its stochastic policy, the one whose rollouts are recorded, reaches
+``medium_fraction`` of the way from D4RL's random to its expert score (1/3 by default). Then
+- ``medium``: rollouts of that policy (stochastic actions), ``medium_steps`` steps;
+- ``medium-replay``: every complete episode the agent played while training;
 - ``random``: rollouts of uniformly random actions, ``random_steps`` steps;
 - with ``expert_train_steps > 0``: training goes on for that many more steps, ``expert``
   records the resulting policy and ``medium-expert`` is medium followed by expert.
@@ -30,6 +31,8 @@ from oppo_sb.datasets import TASKS, Task, local_id
 from oppo_sb.envs.recording import check_new_id, write_minari
 from oppo_sb.errors import OPPOError
 
+ALGORITHMS = ("ppo", "sac")
+
 
 @dataclass(frozen=True)
 class Budget:
@@ -49,14 +52,17 @@ class Budget:
     expert_train_steps: int = 0
     """Extra training after medium for the expert policy; 0 builds no expert data."""
     expert_steps: int = 1_000_000
-    learning_starts: int = 5_000
+    algorithm: str = "ppo"
+    """The behaviour policy's SB3 algorithm: ``ppo`` (rollouts of 256 steps per env, minibatches
+    of 64, observations and rewards normalised; on 2 CPU cores about 1000 env steps/s and
+    hopper's medium return in about 150,000 steps) or ``sac`` (one update per n_envs env
+    steps, batches of 256)."""
     net_arch: tuple[int, ...] = (64, 64)
-    """SAC's hidden layers. On 2 CPU cores 64x64 runs about twice as many updates per second
-    as 256x256 and reached hopper's medium return in about as many updates."""
-    batch_size: int = 256
-    n_envs: int = 4
-    """Environments stepped together: SAC makes one update per n_envs env steps, and the
-    rollouts batch their action predictions."""
+    """Hidden layers of the policy (and value / Q networks)."""
+    n_envs: int = 8
+    """Environments stepped together in training; the rollouts batch their predictions."""
+    learning_starts: int = 5_000
+    """SAC only: random actions before the first update."""
 
 
 @dataclass
@@ -201,6 +207,9 @@ class Builder:
             task = TASKS[task]
         self.task = task
         self.budget = budget or Budget()
+        if self.budget.algorithm not in ALGORITHMS:
+            raise OPPOError(f"unknown behaviour algorithm {self.budget.algorithm!r}; choose "
+                            f"{' or '.join(ALGORITHMS)}")
         self.seed = seed
         default = Path("~/.cache/oppo-sb/build").expanduser() / f"{task.name}-seed{seed}"
         self.workdir = Path(workdir) if workdir is not None else default
@@ -209,20 +218,34 @@ class Builder:
             task.expert_score - task.random_score)
 
     # ------------------------------------------------------------------ behaviour policy
-    def _agent(self, env: Any) -> Any:
-        from stable_baselines3 import SAC
+    def _agent(self, venv: Any) -> Any:
+        """A new or the checkpointed agent on ``venv`` (wrapped in ``VecNormalize`` for PPO)."""
+        from stable_baselines3 import PPO, SAC
+        from stable_baselines3.common.vec_env import VecNormalize
 
+        b = self.budget
         checkpoint = self.workdir / "behaviour.zip"
+        if b.algorithm == "ppo":
+            venv = VecNormalize(venv)
+            stats = self.workdir / "normalisation.npz"
+            if checkpoint.exists() and stats.exists():
+                with np.load(stats) as saved:
+                    for name in ("obs_rms", "ret_rms"):
+                        rms = getattr(venv, name)
+                        rms.mean, rms.var = saved[f"{name}_mean"], saved[f"{name}_var"]
+                        rms.count = float(saved[f"{name}_count"])
+                return PPO.load(checkpoint, env=venv, device="cpu")
+            return PPO("MlpPolicy", venv, n_steps=256, batch_size=64, seed=self.seed,
+                       policy_kwargs={"net_arch": list(b.net_arch)}, device="cpu", verbose=0)
         if checkpoint.exists():
-            agent = SAC.load(checkpoint, env=env, device="cpu")
+            agent = SAC.load(checkpoint, env=venv, device="cpu")
             replay = self.workdir / "replay_buffer.pkl"
             if replay.exists():
                 agent.load_replay_buffer(replay)
             return agent
-        b = self.budget
         # Two vector steps, then two updates: the same one update per n_envs env steps with
         # half SB3's per-call overhead; fused Adam is about 15% faster per update on CPU.
-        return SAC("MlpPolicy", env, learning_starts=b.learning_starts, batch_size=b.batch_size,
+        return SAC("MlpPolicy", venv, learning_starts=b.learning_starts, batch_size=256,
                    buffer_size=min(b.max_train_steps + b.expert_train_steps, 1_000_000),
                    train_freq=2, gradient_steps=2,
                    policy_kwargs={"net_arch": list(b.net_arch),
@@ -241,25 +264,41 @@ class Builder:
                     episodes: Sequence[dict[str, np.ndarray]]) -> None:
         self.workdir.mkdir(parents=True, exist_ok=True)
         agent.save(self.workdir / "behaviour.zip")
-        agent.save_replay_buffer(self.workdir / "replay_buffer.pkl")
+        normaliser = agent.get_vec_normalize_env()
+        if normaliser is not None:
+            stats: dict[str, Any] = {
+                f"{name}_{field}": np.asarray(getattr(getattr(normaliser, name), field))
+                for name in ("obs_rms", "ret_rms") for field in ("mean", "var", "count")}
+            tmp = self.workdir / "normalisation.tmp.npz"
+            np.savez(tmp, **stats)
+            os.replace(tmp, self.workdir / "normalisation.npz")
+        if hasattr(agent, "save_replay_buffer"):
+            agent.save_replay_buffer(self.workdir / "replay_buffer.pkl")
         _save_episodes(self.workdir / "replay_episodes.npz", episodes)
         tmp = self.workdir / "state.json.tmp"
         tmp.write_text(json.dumps(asdict(state)))
         os.replace(tmp, self.workdir / "state.json")
 
     def _policy(self, agent: Any, deterministic: bool) -> Callable[[np.ndarray], np.ndarray]:
-        return lambda obs: agent.predict(obs, deterministic=deterministic)[0]
+        """Raw observations in, actions out (normalised first where the agent trained so)."""
+        normaliser = agent.get_vec_normalize_env()
+        if normaliser is None:
+            return lambda obs: agent.predict(obs, deterministic=deterministic)[0]
+        return lambda obs: agent.predict(normaliser.normalize_obs(obs),
+                                         deterministic=deterministic)[0]
 
     def evaluate(self, agent: Any) -> float:
-        """Mean return of the deterministic policy over ``eval_episodes`` episodes."""
+        """Mean return over ``eval_episodes`` episodes of the stochastic policy (the one
+        whose rollouts are recorded)."""
         n = self.budget.eval_episodes
-        episodes = rollouts(self.task.env_id, self._policy(agent, True),
+        episodes = rollouts(self.task.env_id, self._policy(agent, False),
                             seed=10_000 + self.seed, episodes=n, n_envs=n)
         return float(np.mean([e["rewards"].sum() for e in episodes]))
 
     @one_torch_thread()
     def train_to_medium(self) -> tuple[Any, list[dict[str, np.ndarray]], BuildState]:
-        """Train (or resume) SAC until its evaluation return reaches the medium target."""
+        """Train (or resume) the behaviour policy until its evaluation return reaches the
+        medium target."""
         from stable_baselines3.common.vec_env import DummyVecEnv
 
         b = self.budget
@@ -307,7 +346,8 @@ class Builder:
         n_envs = self.budget.n_envs
         episodes: dict[str, list[dict[str, np.ndarray]]] = {}
         recipe: dict[str, Any] = {"budget": asdict(self.budget), "seed": self.seed,
-                                  "env_id": self.task.env_id, "behaviour": "SB3 SAC"}
+                                  "env_id": self.task.env_id,
+                                  "behaviour": f"SB3 {self.budget.algorithm.upper()}"}
         if {"medium", "medium-replay", "medium-expert", "expert"} & set(kinds):
             agent, replay, state = self.train_to_medium()
             recipe["medium_training_steps"] = state.trained_steps

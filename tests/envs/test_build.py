@@ -9,7 +9,7 @@ from oppo_sb.data import TrajectoryDataset
 from oppo_sb.envs.build import Budget, Builder
 
 TINY_BUDGET = Budget(max_train_steps=6000, eval_every=500, eval_episodes=3, medium_steps=400,
-                     random_steps=200, learning_starts=200, net_arch=(32, 32), batch_size=64)
+                     random_steps=200, net_arch=(32, 32))
 
 
 @pytest.fixture(scope="module")
@@ -62,11 +62,30 @@ def test_an_interrupted_build_resumes(built, tmp_path, monkeypatch):
     assert state.trained_steps == builder._state().trained_steps
     assert len(replay) > 0
     assert agent.num_timesteps == state.trained_steps
+    # PPO's observation normalisation comes back with it (fresh statistics are 0 / 1)
+    stats = np.load(root / "work" / "normalisation.npz")
+    restored = agent.get_vec_normalize_env().obs_rms
+    assert not np.allclose(stats["obs_rms_mean"], 0) and not np.allclose(stats["obs_rms_var"], 1)
+    assert np.array_equal(restored.mean, stats["obs_rms_mean"])
+    assert np.array_equal(restored.var, stats["obs_rms_var"])
+
+
+def test_sac_behaviour_policy(tmp_path, monkeypatch):
+    from dataclasses import replace
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "store"))
+    budget = replace(TINY_BUDGET, algorithm="sac", n_envs=4, learning_starts=200)
+    builder = Builder("pointgoal", budget, seed=0, workdir=tmp_path / "w")
+    out = builder.build(["medium"])
+    assert builder._state().medium_reached
+    assert "SB3 SAC" in out["medium"].storage.metadata["description"]
+    assert (tmp_path / "w" / "replay_buffer.pkl").exists()
+    with pytest.raises(OPPOError, match="unknown behaviour algorithm 'td3'; choose ppo or sac"):
+        Builder("pointgoal", replace(TINY_BUDGET, algorithm="td3"))
 
 
 def test_a_budget_too_small_for_medium(tmp_path, monkeypatch):
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "store"))
-    small = Budget(max_train_steps=100, eval_every=100, eval_episodes=1, learning_starts=1000,
+    small = Budget(max_train_steps=100, eval_every=100, eval_episodes=1,
                    net_arch=(8,))
     with pytest.raises(OPPOError, match="did not reach medium.*raise the budget"):
         Builder("pointgoal", small, workdir=tmp_path / "w").build(["medium"])
