@@ -26,6 +26,7 @@ def main() -> None:
     parser.add_argument("task", default="hopper", nargs="?")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--medium-steps", type=int, default=Budget.medium_steps)
+    parser.add_argument("--algorithm", default=Budget.algorithm, help="ppo or sac")
     parser.add_argument("--workdir", default=None, help="checkpoint folder (default: the "
                         "builder's; an existing one resumes)")
     args = parser.parse_args()
@@ -33,13 +34,14 @@ def main() -> None:
     def progress(message: str) -> None:
         print(f"[{time.perf_counter() - started:7.0f}s] {message}", flush=True)
 
-    builder = Builder(args.task, Budget(medium_steps=args.medium_steps), seed=args.seed,
-                      workdir=args.workdir, progress=progress)
+    budget = Budget(medium_steps=args.medium_steps, algorithm=args.algorithm)
+    builder = Builder(args.task, budget, seed=args.seed, workdir=args.workdir,
+                      progress=progress)
     out = builder.build(["medium", "medium-replay"])
     elapsed = time.perf_counter() - started
     state = builder._state()
     print(f"\n{args.task}: built medium + medium-replay in {elapsed / 60:.1f} min; behaviour "
-          f"policy trained {state.trained_steps} steps to evaluation return "
+          f"policy ({args.algorithm}) trained {state.trained_steps} steps to evaluation return "
           f"{state.evaluations[-1][1]:.1f} (target {builder.target:.1f})")
     print(f"{'dataset':<36}{'episodes':>9}{'steps':>10}{'return mean':>12}{'std':>8}"
           f"{'min':>8}{'max':>8}{'MiB':>7}")
