@@ -26,7 +26,7 @@ def main() -> None:
     parser.add_argument("task", default="hopper", nargs="?")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--medium-steps", type=int, default=Budget.medium_steps)
-    parser.add_argument("--algorithm", default=Budget.algorithm, help="ppo or sac")
+    parser.add_argument("--algorithm", help="ppo or sac (default: the task's)")
     parser.add_argument("--workdir", default=None, help="checkpoint folder (default: the "
                         "builder's; an existing one resumes)")
     args = parser.parse_args()
@@ -41,8 +41,8 @@ def main() -> None:
     elapsed = time.perf_counter() - started
     state = builder._state()
     print(f"\n{args.task}: built medium + medium-replay in {elapsed / 60:.1f} min; behaviour "
-          f"policy ({args.algorithm}) trained {state.trained_steps} steps to evaluation return "
-          f"{state.evaluations[-1][1]:.1f} (target {builder.target:.1f})")
+          f"policy ({builder.algorithm}) trained {state.trained_steps} steps to evaluation "
+          f"return {state.evaluations[-1][1]:.1f} (target {builder.target:.1f})")
     print(f"{'dataset':<36}{'episodes':>9}{'steps':>10}{'return mean':>12}{'std':>8}"
           f"{'min':>8}{'max':>8}{'MiB':>7}")
     for dataset in out.values():

@@ -434,8 +434,8 @@ def datasets_build(
                                  "builds medium, medium-replay, random) or an alias such as "
                                  "hopper-medium."),
     seed: int = typer.Option(0, help="Seed of the behaviour policy and rollouts."),
-    algorithm: str = typer.Option(BUDGET.algorithm, help="Behaviour policy: ppo or sac "
-                                  "(SB3)."),
+    algorithm: str = typer.Option(None, help="Behaviour policy: ppo or sac (SB3; default: "
+                                  "the task's, sac for halfcheetah, ppo otherwise)."),
     max_train_steps: int = typer.Option(BUDGET.max_train_steps, help="Give up if the behaviour "
                                         "policy is not medium by then."),
     medium_steps: int = typer.Option(BUDGET.medium_steps, help="Steps of medium rollouts."),

@@ -52,11 +52,11 @@ class Budget:
     expert_train_steps: int = 0
     """Extra training after medium for the expert policy; 0 builds no expert data."""
     expert_steps: int = 1_000_000
-    algorithm: str = "ppo"
-    """The behaviour policy's SB3 algorithm: ``ppo`` (rollouts of 256 steps per env, minibatches
-    of 64, observations and rewards normalised; on 2 CPU cores about 1000 env steps/s and
-    hopper's medium return in about 150,000 steps) or ``sac`` (one update per n_envs env
-    steps, batches of 256)."""
+    algorithm: str | None = None
+    """The behaviour policy's SB3 algorithm, None for the task's ``behaviour``: ``ppo``
+    (rollouts of 256 steps per env, minibatches of 64, observations and rewards normalised;
+    on 2 CPU cores about 1000 env steps/s, hopper's medium return after about 110,000 steps)
+    or ``sac`` (one update per n_envs env steps, batches of 256)."""
     net_arch: tuple[int, ...] = (64, 64)
     """Hidden layers of the policy (and value / Q networks)."""
     n_envs: int = 8
@@ -207,8 +207,9 @@ class Builder:
             task = TASKS[task]
         self.task = task
         self.budget = budget or Budget()
-        if self.budget.algorithm not in ALGORITHMS:
-            raise OPPOError(f"unknown behaviour algorithm {self.budget.algorithm!r}; choose "
+        self.algorithm = self.budget.algorithm or task.behaviour
+        if self.algorithm not in ALGORITHMS:
+            raise OPPOError(f"unknown behaviour algorithm {self.algorithm!r}; choose "
                             f"{' or '.join(ALGORITHMS)}")
         self.seed = seed
         default = Path("~/.cache/oppo-sb/build").expanduser() / f"{task.name}-seed{seed}"
@@ -225,7 +226,7 @@ class Builder:
 
         b = self.budget
         checkpoint = self.workdir / "behaviour.zip"
-        if b.algorithm == "ppo":
+        if self.algorithm == "ppo":
             venv = VecNormalize(venv)
             stats = self.workdir / "normalisation.npz"
             if checkpoint.exists() and stats.exists():
@@ -347,7 +348,7 @@ class Builder:
         episodes: dict[str, list[dict[str, np.ndarray]]] = {}
         recipe: dict[str, Any] = {"budget": asdict(self.budget), "seed": self.seed,
                                   "env_id": self.task.env_id,
-                                  "behaviour": f"SB3 {self.budget.algorithm.upper()}"}
+                                  "behaviour": f"SB3 {self.algorithm.upper()}"}
         if {"medium", "medium-replay", "medium-expert", "expert"} & set(kinds):
             agent, replay, state = self.train_to_medium()
             recipe["medium_training_steps"] = state.trained_steps

@@ -16,19 +16,22 @@ _ALIAS_RE = re.compile(r"^(?P<task>[a-z0-9]+)-(?P<kind>[a-z-]+)$")
 
 @dataclass(frozen=True)
 class Task:
-    """A benchmark task: its gymnasium env and D4RL's reference returns (random, expert)."""
+    """A benchmark task: its gymnasium env, D4RL's reference returns (random, expert) and the
+    SB3 algorithm the local builder trains its behaviour policy with."""
 
     name: str
     env_id: str
     random_score: float
     expert_score: float
+    behaviour: str = "ppo"
 
 
 TASKS: dict[str, Task] = {
     # D4RL's published reference returns (Fu et al., 2020, infos.py).
     "hopper": Task("hopper", "Hopper-v5", -20.272305, 3234.3),
     "walker2d": Task("walker2d", "Walker2d-v5", 1.629008, 4592.3),
-    "halfcheetah": Task("halfcheetah", "HalfCheetah-v5", -280.178953, 12135.0),
+    # PPO's HalfCheetah return grows slowly (118 after 80,000 steps here); SAC is quicker.
+    "halfcheetah": Task("halfcheetah", "HalfCheetah-v5", -280.178953, 12135.0, "sac"),
     # The toy task of oppo_sb.envs; reference returns measured from its scripted policies
     # (uniform random and goal-seeking behaviour, see oppo_sb.envs.toy).
     "pointgoal": Task("pointgoal", "oppo_sb/PointGoal-v0", -38.0, -9.0),

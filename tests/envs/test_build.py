@@ -83,6 +83,12 @@ def test_sac_behaviour_policy(tmp_path, monkeypatch):
         Builder("pointgoal", replace(TINY_BUDGET, algorithm="td3"))
 
 
+def test_each_task_has_its_behaviour_algorithm(tmp_path):
+    assert Builder("hopper", workdir=tmp_path).algorithm == "ppo"
+    assert Builder("halfcheetah", workdir=tmp_path).algorithm == "sac"
+    assert Builder("halfcheetah", Budget(algorithm="ppo"), workdir=tmp_path).algorithm == "ppo"
+
+
 def test_a_budget_too_small_for_medium(tmp_path, monkeypatch):
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "store"))
     small = Budget(max_train_steps=100, eval_every=100, eval_episodes=1,
