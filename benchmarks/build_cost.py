@@ -26,6 +26,8 @@ def main() -> None:
     parser.add_argument("task", default="hopper", nargs="?")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--medium-steps", type=int, default=Budget.medium_steps)
+    parser.add_argument("--n-envs", type=int, default=Budget.n_envs,
+                        help="training envs (SAC: one update per n_envs env steps)")
     parser.add_argument("--algorithm", help="ppo or sac (default: the task's)")
     parser.add_argument("--workdir", default=None, help="checkpoint folder (default: the "
                         "builder's; an existing one resumes)")
@@ -34,7 +36,8 @@ def main() -> None:
     def progress(message: str) -> None:
         print(f"[{time.perf_counter() - started:7.0f}s] {message}", flush=True)
 
-    budget = Budget(medium_steps=args.medium_steps, algorithm=args.algorithm)
+    budget = Budget(medium_steps=args.medium_steps, algorithm=args.algorithm,
+                    n_envs=args.n_envs)
     builder = Builder(args.task, budget, seed=args.seed, workdir=args.workdir,
                       progress=progress)
     out = builder.build(["medium", "medium-replay"])

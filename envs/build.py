@@ -32,6 +32,8 @@ from oppo_sb.envs.recording import check_new_id, write_minari
 from oppo_sb.errors import OPPOError
 
 ALGORITHMS = ("ppo", "sac")
+RECORDING_ENVS = 32
+"""Envs stepped together when recording medium / expert rollouts (batched predictions)."""
 
 
 @dataclass(frozen=True)
@@ -344,7 +346,6 @@ class Builder:
             raise OPPOError("expert data needs a budget with expert_train_steps > 0")
         check_new_id(*(local_id(self.task.name, k) for k in kinds))
         env = make_env(self.task.env_id)
-        n_envs = self.budget.n_envs
         episodes: dict[str, list[dict[str, np.ndarray]]] = {}
         recipe: dict[str, Any] = {"budget": asdict(self.budget), "seed": self.seed,
                                   "env_id": self.task.env_id,
@@ -358,21 +359,22 @@ class Builder:
                 self.progress(f"{self.task.name}: recording medium rollouts")
                 episodes["medium"] = rollouts(
                     self.task.env_id, self._policy(agent, False), seed=self.seed + 1_000_000,
-                    steps=self.budget.medium_steps, n_envs=4 * n_envs)
+                    steps=self.budget.medium_steps, n_envs=RECORDING_ENVS)
             if {"expert", "medium-expert"} & set(kinds):
                 self.progress(f"{self.task.name}: training on to expert")
                 agent.learn(self.budget.expert_train_steps, reset_num_timesteps=False)
                 recipe["expert_evaluation_return"] = self.evaluate(agent)
                 episodes["expert"] = rollouts(
                     self.task.env_id, self._policy(agent, False), seed=self.seed + 2_000_000,
-                    steps=self.budget.expert_steps, n_envs=4 * n_envs)
+                    steps=self.budget.expert_steps, n_envs=RECORDING_ENVS)
                 episodes["medium-expert"] = episodes["medium"] + episodes["expert"]
         if "random" in kinds:
             space = env.action_space
             space.seed(self.seed)
             episodes["random"] = rollouts(
                 self.task.env_id, lambda obs: np.stack([space.sample() for _ in obs]),
-                seed=self.seed + 3_000_000, steps=self.budget.random_steps, n_envs=n_envs)
+                seed=self.seed + 3_000_000, steps=self.budget.random_steps,
+                n_envs=RECORDING_ENVS)
         out = {}
         for kind in kinds:
             eps = episodes[kind]
