@@ -27,7 +27,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--medium-steps", type=int, default=Budget.medium_steps)
     parser.add_argument("--n-envs", type=int, default=Budget.n_envs,
-                        help="training envs (SAC: one update per n_envs env steps)")
+                        help="training envs stepped together")
     parser.add_argument("--algorithm", help="ppo or sac (default: the task's)")
     parser.add_argument("--workdir", default=None, help="checkpoint folder (default: the "
                         "builder's; an existing one resumes)")

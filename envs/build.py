@@ -58,7 +58,7 @@ class Budget:
     """The behaviour policy's SB3 algorithm, None for the task's ``behaviour``: ``ppo``
     (rollouts of 256 steps per env, minibatches of 64, observations and rewards normalised;
     on 2 CPU cores about 1000 env steps/s, hopper's medium return after about 110,000 steps)
-    or ``sac`` (one update per n_envs env steps, batches of 256)."""
+    or ``sac`` (one update per env step, batches of 256; about 100 env steps/s here)."""
     net_arch: tuple[int, ...] = (64, 64)
     """Hidden layers of the policy (and value / Q networks)."""
     n_envs: int = 8
@@ -246,11 +246,11 @@ class Builder:
             if replay.exists():
                 agent.load_replay_buffer(replay)
             return agent
-        # Two vector steps, then two updates: the same one update per n_envs env steps with
-        # half SB3's per-call overhead; fused Adam is about 15% faster per update on CPU.
+        # One update per env step (gradient_steps=-1: as many as the vector step collected);
+        # fused Adam is about 15% faster per update on CPU.
         return SAC("MlpPolicy", venv, learning_starts=b.learning_starts, batch_size=256,
                    buffer_size=min(b.max_train_steps + b.expert_train_steps, 1_000_000),
-                   train_freq=2, gradient_steps=2,
+                   train_freq=1, gradient_steps=-1,
                    policy_kwargs={"net_arch": list(b.net_arch),
                                   "optimizer_kwargs": {"fused": True}},
                    seed=self.seed, device="cpu", verbose=0)
