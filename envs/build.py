@@ -69,11 +69,13 @@ class Budget:
 
 @dataclass
 class BuildState:
-    """What a checkpoint remembers besides the SAC agent itself."""
+    """What a checkpoint remembers besides the agent itself."""
 
     trained_steps: int = 0
     medium_reached: bool = False
     evaluations: list[tuple[int, float]] = field(default_factory=list)
+    algorithm: str = "sac"
+    """The learner that wrote the checkpoint (checkpoints without the field are SAC's)."""
 
 
 class EpisodeRecorder(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray]):
@@ -178,8 +180,8 @@ def _load_episodes(path: Path) -> list[dict[str, np.ndarray]]:
 
 @contextmanager
 def one_torch_thread() -> Iterator[None]:
-    """SAC's small nets run no faster on two threads, and the second one spins on a core
-    that other work could use."""
+    """The behaviour policy's small nets run no faster on two threads, and the second one
+    spins on a core that other work could use."""
     import torch
 
     before = torch.get_num_threads()
@@ -261,7 +263,8 @@ class Builder:
             return BuildState()
         raw = json.loads(path.read_text())
         return BuildState(raw["trained_steps"], raw["medium_reached"],
-                          [(int(t), float(r)) for t, r in raw["evaluations"]])
+                          [(int(t), float(r)) for t, r in raw["evaluations"]],
+                          raw.get("algorithm", "sac"))
 
     def _checkpoint(self, agent: Any, state: BuildState,
                     episodes: Sequence[dict[str, np.ndarray]]) -> None:
@@ -305,12 +308,17 @@ class Builder:
         from stable_baselines3.common.vec_env import DummyVecEnv
 
         b = self.budget
+        state = self._state()
+        if (self.workdir / "state.json").exists() and state.algorithm != self.algorithm:
+            raise OPPOError(f"{self.workdir} holds a {state.algorithm.upper()} build; resume it "
+                            f"with --algorithm {state.algorithm}, or delete that folder to "
+                            "start afresh")
+        state.algorithm = self.algorithm
         replay = _load_episodes(self.workdir / "replay_episodes.npz")
         make_env(self.task.env_id).close()  # a clear error before SB3 builds anything
         venv = DummyVecEnv([lambda: EpisodeRecorder(gym.make(self.task.env_id), replay)]
                            * b.n_envs)
         agent = self._agent(venv)
-        state = self._state()
         saved = state.trained_steps
         while not state.medium_reached:
             if state.trained_steps >= b.max_train_steps:

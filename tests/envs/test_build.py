@@ -81,6 +81,9 @@ def test_sac_behaviour_policy(tmp_path, monkeypatch):
     assert (tmp_path / "w" / "replay_buffer.pkl").exists()
     with pytest.raises(OPPOError, match="unknown behaviour algorithm 'td3'; choose ppo or sac"):
         Builder("pointgoal", replace(TINY_BUDGET, algorithm="td3"))
+    # the SAC checkpoint is not resumed by PPO
+    with pytest.raises(OPPOError, match="holds a SAC build; resume it with --algorithm sac"):
+        Builder("pointgoal", TINY_BUDGET, seed=0, workdir=tmp_path / "w").train_to_medium()
 
 
 def test_each_task_has_its_behaviour_algorithm(tmp_path):
