@@ -64,11 +64,12 @@ def run_key(spec: dict[str, Any]) -> tuple[Any, ...]:
             spec["variant"], spec["preset"], spec.get("segment_len", SEGMENT_LEN))
 
 
-def label_tag(spec: dict[str, Any]) -> str:
-    """The labels' part of file names and dataset ids: count, seed and (when not the
-    default) segment length, so runs with other labels never reuse these."""
+def label_tag(spec: dict[str, Any], seed: bool = True) -> str:
+    """The labels' part of file names and dataset ids: count, seed (unless ``seed`` is False)
+    and, when not the default, segment length, so runs with other labels never reuse these."""
     k = spec.get("segment_len", SEGMENT_LEN)
-    return f"l{spec['labels']}-s{spec['seed']}" + (f"-k{k}" if k != SEGMENT_LEN else "")
+    return (f"l{spec['labels']}" + (f"-s{spec['seed']}" if seed else "")
+            + (f"-k{k}" if k != SEGMENT_LEN else ""))
 
 
 def load_results(path: Path | None = None) -> list[dict[str, Any]]:
@@ -193,7 +194,7 @@ def job_oppo(spec: dict[str, Any]) -> list[dict[str, Any]]:
         if spec["seed"] == 0:
             space = z_space(model, data, segments=1000, seed=0)
             FIGURES.mkdir(exist_ok=True)
-            figure = FIGURES / f"zspace-{slug(spec['dataset'])}-l{spec['labels']}.png"
+            figure = FIGURES / f"zspace-{slug(spec['dataset'])}-{label_tag(spec, seed=False)}.png"
             try:
                 plot_z_space(space, figure, title=f"{spec['dataset']}: z* among 1000 windows")
                 picture: str | None = str(figure.relative_to(HERE))

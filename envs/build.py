@@ -154,14 +154,20 @@ def rollouts(env_id: str, act: Callable[[np.ndarray], np.ndarray], seed: int,
     return recorded
 
 
+def _write_whole(path: Path, write: Callable[[Path], object]) -> None:
+    """``write`` a sibling temporary file (same suffix, which SB3 and numpy keep), then rename
+    it over ``path``: an interrupted checkpoint leaves the previous file intact."""
+    tmp = path.with_name(f"{path.stem}.tmp{path.suffix}")
+    write(tmp)
+    os.replace(tmp, path)
+
+
 def _save_episodes(path: Path, episodes: Sequence[dict[str, np.ndarray]]) -> None:
     lengths = np.array([len(e["actions"]) for e in episodes], dtype=np.int64)
     arrays: dict[str, Any] = {
         k: np.concatenate([e[k] for e in episodes]) if episodes else np.zeros(0)
         for k in ("observations", "actions", "rewards", "terminations")}
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, lengths=lengths, **arrays)
-    os.replace(tmp, path)
+    _write_whole(path, lambda tmp: np.savez(tmp, lengths=lengths, **arrays))
 
 
 def _load_episodes(path: Path) -> list[dict[str, np.ndarray]]:
@@ -260,7 +266,7 @@ class Builder:
     def _state(self) -> BuildState:
         path = self.workdir / "state.json"
         if not path.exists():
-            return BuildState()
+            return BuildState(algorithm=self.algorithm)
         raw = json.loads(path.read_text())
         return BuildState(raw["trained_steps"], raw["medium_reached"],
                           [(int(t), float(r)) for t, r in raw["evaluations"]],
@@ -269,21 +275,18 @@ class Builder:
     def _checkpoint(self, agent: Any, state: BuildState,
                     episodes: Sequence[dict[str, np.ndarray]]) -> None:
         self.workdir.mkdir(parents=True, exist_ok=True)
-        agent.save(self.workdir / "behaviour.zip")
+        _write_whole(self.workdir / "behaviour.zip", agent.save)
         normaliser = agent.get_vec_normalize_env()
         if normaliser is not None:
             stats: dict[str, Any] = {
                 f"{name}_{field}": np.asarray(getattr(getattr(normaliser, name), field))
                 for name in ("obs_rms", "ret_rms") for field in ("mean", "var", "count")}
-            tmp = self.workdir / "normalisation.tmp.npz"
-            np.savez(tmp, **stats)
-            os.replace(tmp, self.workdir / "normalisation.npz")
+            _write_whole(self.workdir / "normalisation.npz", lambda tmp: np.savez(tmp, **stats))
         if hasattr(agent, "save_replay_buffer"):
-            agent.save_replay_buffer(self.workdir / "replay_buffer.pkl")
+            _write_whole(self.workdir / "replay_buffer.pkl", agent.save_replay_buffer)
         _save_episodes(self.workdir / "replay_episodes.npz", episodes)
-        tmp = self.workdir / "state.json.tmp"
-        tmp.write_text(json.dumps(asdict(state)))
-        os.replace(tmp, self.workdir / "state.json")
+        _write_whole(self.workdir / "state.json",
+                     lambda tmp: tmp.write_text(json.dumps(asdict(state))))
 
     def _policy(self, agent: Any, deterministic: bool) -> Callable[[np.ndarray], np.ndarray]:
         """Raw observations in, actions out (normalised first where the agent trained so)."""
@@ -309,11 +312,10 @@ class Builder:
 
         b = self.budget
         state = self._state()
-        if (self.workdir / "state.json").exists() and state.algorithm != self.algorithm:
+        if state.algorithm != self.algorithm:
             raise OPPOError(f"{self.workdir} holds a {state.algorithm.upper()} build; resume it "
                             f"with --algorithm {state.algorithm}, or delete that folder to "
                             "start afresh")
-        state.algorithm = self.algorithm
         replay = _load_episodes(self.workdir / "replay_episodes.npz")
         make_env(self.task.env_id).close()  # a clear error before SB3 builds anything
         venv = DummyVecEnv([lambda: EpisodeRecorder(gym.make(self.task.env_id), replay)]

@@ -45,6 +45,7 @@ def test_segment_length_separates_runs_and_label_files():
     assert harness.run_key(default) != harness.run_key(longer)
     assert harness.label_tag(default) == "l1000-s0"  # the files earlier runs wrote
     assert harness.label_tag(longer) == "l1000-s0-k50"
+    assert harness.label_tag(longer, seed=False) == "l1000-k50"  # z-space figures (seed 0)
 
 
 def test_config_layers_paper_preset_variant_and_budget():

@@ -63,6 +63,7 @@ def test_an_interrupted_build_resumes(built, tmp_path, monkeypatch):
     assert len(replay) > 0
     assert agent.num_timesteps == state.trained_steps
     # PPO's observation normalisation comes back with it (fresh statistics are 0 / 1)
+    assert not list((root / "work").glob("*.tmp*"))  # every checkpoint file renamed into place
     stats = np.load(root / "work" / "normalisation.npz")
     restored = agent.get_vec_normalize_env().obs_rms
     assert not np.allclose(stats["obs_rms_mean"], 0) and not np.allclose(stats["obs_rms_var"], 1)
