@@ -30,7 +30,7 @@ TASKS: dict[str, Task] = {
     # D4RL's published reference returns (Fu et al., 2020, infos.py).
     "hopper": Task("hopper", "Hopper-v5", -20.272305, 3234.3),
     "walker2d": Task("walker2d", "Walker2d-v5", 1.629008, 4592.3),
-    # PPO's HalfCheetah return grows slowly (118 after 80,000 steps here); SAC is quicker.
+    # PPO's HalfCheetah return grew slowly here (112.8 after 81,920 steps); SAC is quicker.
     "halfcheetah": Task("halfcheetah", "HalfCheetah-v5", -280.178953, 12135.0, "sac"),
     # The toy task of oppo_sb.envs; reference returns measured from its scripted policies
     # (uniform random and goal-seeking behaviour, see oppo_sb.envs.toy).
