@@ -20,6 +20,7 @@ z-space percentile (``zspace``). d3rlpy (IQL, DT, BC) runs in its own environmen
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import itertools
 import json
@@ -162,7 +163,7 @@ def _score_row(spec: dict[str, Any], method: str, returns: list[float], wall: fl
 
 def job_oppo(spec: dict[str, Any]) -> list[dict[str, Any]]:
     from oppo_sb import OPPO, OPPOConfig
-    from oppo_sb.analysis import plot_z_space, z_space
+    from oppo_sb.analysis import context_use, plot_z_space, z_space
     from oppo_sb.data import as_trajectory_dataset
     from oppo_sb.envs.evaluation import evaluate_episodes, evaluate_returns
 
@@ -180,7 +181,8 @@ def job_oppo(spec: dict[str, Any]) -> list[dict[str, Any]]:
     env_id = data.env_spec.id
     returns, successes = evaluate_episodes(model, env_id, EVAL_EPISODES, EVAL_SEED,
                                            n_envs=EVAL_EPISODES)
-    extra: dict[str, Any] = {"config": config.to_dict()}
+    extra: dict[str, Any] = {"config": config.to_dict(),
+                             "context_use": dataclasses.asdict(context_use(model, data))}
     if successes is not None:
         extra["success_rate"] = float(successes.mean())
     rows = [_score_row(spec, spec["method"], returns.tolist(), wall, data.ref_scores, **extra)]
@@ -201,7 +203,7 @@ def job_oppo(spec: dict[str, Any]) -> list[dict[str, Any]]:
             except Exception as exc:  # matplotlib missing: keep the numbers
                 print(f"no figure: {exc}", file=sys.stderr)
                 picture = None
-            base = {k: v for k, v in rows[0].items() if k != "success_rate"}
+            base = {k: v for k, v in rows[0].items() if k not in ("success_rate", "context_use")}
             rows.append({**base, "method": "zspace", "percentile": space.percentile,
                          "near_return": space.near_return(),
                          "mean_window_return": float(space.returns.mean()),
@@ -292,10 +294,15 @@ def command_run(args: argparse.Namespace) -> None:
         specs.append(spec)
     print(f"{len(specs)} runs to do", flush=True)
 
+    def say(line: str) -> None:
+        # One write per line, so the pool's threads never interleave inside a line.
+        sys.stdout.write(line + "\n")
+        sys.stdout.flush()
+
     def one(spec: dict[str, Any]) -> None:
         label = f"{spec['method']} {spec['dataset']} seed {spec['seed']} labels " \
                 f"{spec['labels']} {spec['variant']}".strip()
-        print(f"start {label}", flush=True)
+        say(f"start {label}")
         started = time.perf_counter()
         child = subprocess.run([sys.executable, __file__, "job", json.dumps(spec)],
                                capture_output=True, text=True,
@@ -303,7 +310,7 @@ def command_run(args: argparse.Namespace) -> None:
         lines = [ln for ln in child.stdout.splitlines() if ln.startswith("[")]
         if child.returncode != 0 or not lines:
             tail = child.stderr.strip().splitlines()[-3:]
-            print(f"FAILED {label}: {' | '.join(tail)}", flush=True)
+            say(f"FAILED {label}: {' | '.join(tail)}")
             return
         rows = json.loads(lines[-1])
         append_results(rows)
@@ -312,7 +319,7 @@ def command_run(args: argparse.Namespace) -> None:
                                  else f"return {r['score']:.1f}")
             + (f" success {r['success_rate']:.0%}" if "success_rate" in r else "")
             for r in rows if r["method"] != "zspace")
-        print(f"done {label} in {time.perf_counter() - started:.0f}s: {scores}", flush=True)
+        say(f"done {label} in {time.perf_counter() - started:.0f}s: {scores}")
 
     with ThreadPoolExecutor(args.jobs) as pool:
         list(pool.map(one, specs))

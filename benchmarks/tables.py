@@ -99,6 +99,22 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str) -> list[
           ["dataset", *(v or "z_dim=16, alpha=0.5" for v in variants)],
           [[d, *(cell(select(tuned, dataset=d, variant=v)) for v in variants)]
            for d in datasets], tuned)
+    used = [r for r in rows if "context_use" in r and r["method"] in ("oppo", "oppo-a")]
+    if used:
+        keys = sorted({(r["dataset"], r["method"], r["labels"], r["variant"]) for r in used})
+        block("(f) Does the policy read its context? Action error on 1000 dataset windows",
+              ["dataset", "method", "labels", "variant", "own z", "shuffled z", "deployed z*",
+               "action variance", "seeds"],
+              [[d, NAMES[m], str(n), v or "-",
+                *(f"{np.mean([r['context_use'][f] for r in group]):.4f}"
+                  for f in ("own", "shuffled", "deployed", "action_variance")),
+                str(len(group))]
+               for d, m, n, v in keys
+               for group in [select(used, dataset=d, method=m, labels=n, variant=v)]],
+              used, "MSE per action dimension of the final policy (dropout off) reconstructing "
+              "each window's actions from its own embedding (the training condition), from "
+              "another window's, and from the deployment context z*. Own close to shuffled "
+              "means the actions barely depend on z, so no context can steer the policy.")
     spaces = [r for r in rows if r["method"] == "zspace"]
     if spaces:
         out.extend(["### z-space: where z* sits among 1000 dataset windows (seed 0)", "",

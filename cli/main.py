@@ -543,9 +543,10 @@ def inspect_model(
     spec = dataset or model.dataset_id
     if spec is None:
         return
-    from oppo_sb.analysis import plot_z_space, z_space
+    from oppo_sb.analysis import context_use, plot_z_space, z_space
 
-    space = z_space(model, _dataset(spec), segments, seed)
+    data = _dataset(spec)
+    space = z_space(model, data, segments, seed)
     q = np.quantile(space.distance, [0, 0.25, 0.5, 0.75, 1])
     stats = Table("min", "25%", "median", "75%", "max", "z* percentile",
                   title=f"distance from z* to {segments} dataset windows")
@@ -555,6 +556,11 @@ def inspect_model(
                   "is below z*'s (low: z* is central, high: z* lies outside the data).")
     console.print(f"mean window return: nearest 10% to z* {space.near_return():.2f}, all "
                   f"{space.returns.mean():.2f}")
+    use = context_use(model, data, segments, seed)
+    console.print(f"action error (MSE) on {segments} windows: own z {use.own:.4f}, another "
+                  f"window's z {use.shuffled:.4f}, deployed context {use.deployed:.4f} "
+                  f"(action variance {use.action_variance:.4f}); own close to another's "
+                  "means the policy hardly reads z.")
     if plot is not None:
         plot_z_space(space, plot)
         console.print(f"saved {plot}")

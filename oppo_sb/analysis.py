@@ -1,4 +1,5 @@
-"""Where z* sits among the embeddings of dataset segments (the paper's z-space picture)."""
+"""What a trained model learned: where z* sits among the embeddings of dataset segments (the
+paper's z-space picture) and how much the policy's actions depend on its context."""
 
 from __future__ import annotations
 
@@ -42,6 +43,51 @@ def z_space(model: Any, data: TrajectoryDataset, segments: int = 1000, seed: int
     mean_dist = np.linalg.norm(z[:, None] - z[None], axis=-1).mean(1)
     percentile = float((mean_dist < distance.mean()).mean() * 100)
     return ZSpace(z, z_star, returns, distance, percentile)
+
+
+@dataclass
+class ContextUse:
+    """Action error (MSE, per action dimension, over real steps) of the policy on dataset
+    windows under three contexts. ``own`` close to ``shuffled`` means the policy hardly reads
+    z, so no context (z* included) can steer it; ``own`` far below ``shuffled`` means it does."""
+
+    own: float
+    """Each window's own embedding: the training condition (hindsight information matching)."""
+    shuffled: float
+    """Another window's embedding."""
+    deployed: float
+    """The deployment context (z* unless ``set_context`` chose another) for every window."""
+    action_variance: float
+    """The dataset actions' variance: the error of always answering their mean."""
+
+
+def context_use(model: Any, data: TrajectoryDataset, windows: int = 1000, seed: int = 0,
+                chunk: int = 256) -> ContextUse:
+    """Reconstruct the actions of ``windows`` random K-step windows with their own
+    embedding, a shuffled one and the deployment context (dropout off)."""
+    import torch
+
+    rng = np.random.default_rng(seed)
+    batch = model._to_torch(data.sample_windows(rng, windows, model.config.context_len))
+    own = model._encode_batch(batch, chunk)
+    shuffled = own[torch.as_tensor(rng.permutation(len(own)), device=own.device)]
+    deployed = torch.as_tensor(model.context, device=own.device).expand_as(own)
+    model.policy.eval()
+
+    @torch.no_grad()
+    def error(z: torch.Tensor) -> float:
+        total = 0.0
+        for k in range(0, len(z), chunk):
+            part = slice(k, k + chunk)
+            predicted = model.policy(batch.states[part], batch.actions[part], z[part],
+                                     batch.timesteps[part], batch.mask[part])
+            weights = batch.mask[part].unsqueeze(-1).to(predicted.dtype)
+            total += float(((predicted - batch.actions[part]).pow(2) * weights).sum())
+        return total / (float(batch.mask.sum()) * batch.actions.shape[-1])
+
+    actions = batch.actions[batch.mask]
+    return ContextUse(error(own), error(shuffled), error(deployed),
+                      float(actions.var(0, unbiased=False).mean()))
 
 
 def plot_z_space(space: ZSpace, path: str | os.PathLike[str], title: str | None = None) -> None:

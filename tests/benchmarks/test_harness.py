@@ -98,3 +98,14 @@ def test_manipulation_rows_get_a_success_table(tmp_path):
     text = out.read_text()
     assert "| oppo-sb/lift/mixed-v0 | 1000 | cpu | 1000 | 60% +- 10 | 2 | 20.0 |" in text
     assert "lift" not in text.split("## Manipulation")[0]  # kept out of the D4RL tables
+
+
+def test_context_use_gets_a_table(tmp_path):
+    use = {"own": 0.1, "shuffled": 0.3, "deployed": 0.25, "action_variance": 0.4}
+    rows = [{**_row("oppo", s, 50.0), "context_use": use} for s in (0, 1)]
+    rows.append({**_row("zspace", 0, 50.0), "context_use": use, "percentile": 90.0,
+                 "near_return": 1.0, "mean_window_return": 0.5})
+    out = tmp_path / "RESULTS.md"
+    tables.write_tables(rows, out)
+    assert "| hopper-medium | OPPO | 1000 | - | 0.1000 | 0.3000 | 0.2500 | 0.4000 | 2 |" \
+        in out.read_text()

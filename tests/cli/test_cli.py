@@ -67,6 +67,7 @@ def test_end_to_end_build_label_train_evaluate(store):
                        store / "z.png")
     assert inspected.exit_code == 0, inspected.output
     assert "z* percentile" in inspected.output and (store / "z.png").exists()
+    assert "own z" in inspected.output and "deployed context" in inspected.output
     resumed = invoke("train", "--dataset", "minari:pointgoal-medium", "-p", store / "prefs",
                      "--steps", "30", "-o", store / "m2.zip", "--resume", store / "m.zip",
                      "--eval-episodes", "1")
