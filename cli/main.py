@@ -559,8 +559,8 @@ def inspect_model(
     use = context_use(model, data, segments, seed)
     console.print(f"action error (MSE) on {segments} windows: own z {use.own:.4f}, another "
                   f"window's z {use.shuffled:.4f}, deployed context {use.deployed:.4f} "
-                  f"(action variance {use.action_variance:.4f}); own close to another's "
-                  "means the policy hardly reads z.")
+                  f"(action variance {use.action_variance:.4f}); the further own is "
+                  "below another's, the more the policy reads z.")
     if plot is not None:
         plot_z_space(space, plot)
         console.print(f"saved {plot}")
