@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
@@ -76,6 +77,9 @@ class BuildState:
     evaluations: list[tuple[int, float]] = field(default_factory=list)
     algorithm: str = "sac"
     """The learner that wrote the checkpoint (checkpoints without the field are SAC's)."""
+    checkpoint: str = ""
+    """The workdir's sub-folder holding this state's agent and episodes ("" for builds
+    that wrote them into the workdir itself)."""
 
 
 class EpisodeRecorder(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray]):
@@ -154,20 +158,12 @@ def rollouts(env_id: str, act: Callable[[np.ndarray], np.ndarray], seed: int,
     return recorded
 
 
-def _write_whole(path: Path, write: Callable[[Path], object]) -> None:
-    """``write`` a sibling temporary file (same suffix, which SB3 and numpy keep), then rename
-    it over ``path``: an interrupted checkpoint leaves the previous file intact."""
-    tmp = path.with_name(f"{path.stem}.tmp{path.suffix}")
-    write(tmp)
-    os.replace(tmp, path)
-
-
 def _save_episodes(path: Path, episodes: Sequence[dict[str, np.ndarray]]) -> None:
     lengths = np.array([len(e["actions"]) for e in episodes], dtype=np.int64)
     arrays: dict[str, Any] = {
         k: np.concatenate([e[k] for e in episodes]) if episodes else np.zeros(0)
         for k in ("observations", "actions", "rewards", "terminations")}
-    _write_whole(path, lambda tmp: np.savez(tmp, lengths=lengths, **arrays))
+    np.savez(path, lengths=lengths, **arrays)
 
 
 def _load_episodes(path: Path) -> list[dict[str, np.ndarray]]:
@@ -229,16 +225,17 @@ class Builder:
             task.expert_score - task.random_score)
 
     # ------------------------------------------------------------------ behaviour policy
-    def _agent(self, venv: Any) -> Any:
-        """A new or the checkpointed agent on ``venv`` (wrapped in ``VecNormalize`` for PPO)."""
+    def _agent(self, venv: Any, files: Path) -> Any:
+        """A new agent on ``venv`` (wrapped in ``VecNormalize`` for PPO), or the one
+        checkpointed in ``files``."""
         from stable_baselines3 import PPO, SAC
         from stable_baselines3.common.vec_env import VecNormalize
 
         b = self.budget
-        checkpoint = self.workdir / "behaviour.zip"
+        checkpoint = files / "behaviour.zip"
         if self.algorithm == "ppo":
             venv = VecNormalize(venv)
-            stats = self.workdir / "normalisation.npz"
+            stats = files / "normalisation.npz"
             if checkpoint.exists() and stats.exists():
                 with np.load(stats) as saved:
                     for name in ("obs_rms", "ret_rms"):
@@ -250,7 +247,7 @@ class Builder:
                        policy_kwargs={"net_arch": list(b.net_arch)}, device="cpu", verbose=0)
         if checkpoint.exists():
             agent = SAC.load(checkpoint, env=venv, device="cpu")
-            replay = self.workdir / "replay_buffer.pkl"
+            replay = files / "replay_buffer.pkl"
             if replay.exists():
                 agent.load_replay_buffer(replay)
             return agent
@@ -270,23 +267,38 @@ class Builder:
         raw = json.loads(path.read_text())
         return BuildState(raw["trained_steps"], raw["medium_reached"],
                           [(int(t), float(r)) for t, r in raw["evaluations"]],
-                          raw.get("algorithm", "sac"))
+                          raw.get("algorithm", "sac"), raw.get("checkpoint", ""))
 
     def _checkpoint(self, agent: Any, state: BuildState,
                     episodes: Sequence[dict[str, np.ndarray]]) -> None:
-        self.workdir.mkdir(parents=True, exist_ok=True)
-        _write_whole(self.workdir / "behaviour.zip", agent.save)
+        """Write the agent, its normalisation or replay buffer and the episodes into a new
+        folder, then point state.json at it (one atomic rename) and drop older folders: an
+        interruption anywhere leaves the previous checkpoint whole and in use."""
+        name = f"checkpoint-{state.trained_steps}"
+        files = self.workdir / name
+        if files.exists():  # left by an interrupted checkpoint at the same step
+            shutil.rmtree(files)
+        files.mkdir(parents=True)
+        agent.save(files / "behaviour.zip")
         normaliser = agent.get_vec_normalize_env()
         if normaliser is not None:
             stats: dict[str, Any] = {
-                f"{name}_{field}": np.asarray(getattr(getattr(normaliser, name), field))
-                for name in ("obs_rms", "ret_rms") for field in ("mean", "var", "count")}
-            _write_whole(self.workdir / "normalisation.npz", lambda tmp: np.savez(tmp, **stats))
+                f"{rms}_{stat}": np.asarray(getattr(getattr(normaliser, rms), stat))
+                for rms in ("obs_rms", "ret_rms") for stat in ("mean", "var", "count")}
+            np.savez(files / "normalisation.npz", **stats)
         if hasattr(agent, "save_replay_buffer"):
-            _write_whole(self.workdir / "replay_buffer.pkl", agent.save_replay_buffer)
-        _save_episodes(self.workdir / "replay_episodes.npz", episodes)
-        _write_whole(self.workdir / "state.json",
-                     lambda tmp: tmp.write_text(json.dumps(asdict(state))))
+            agent.save_replay_buffer(files / "replay_buffer.pkl")
+        _save_episodes(files / "replay_episodes.npz", episodes)
+        state.checkpoint = name
+        tmp = self.workdir / "state.tmp.json"
+        tmp.write_text(json.dumps(asdict(state)))
+        os.replace(tmp, self.workdir / "state.json")
+        for old in self.workdir.glob("checkpoint-*"):
+            if old.name != name:
+                shutil.rmtree(old, ignore_errors=True)
+        for legacy in ("behaviour.zip", "normalisation.npz", "replay_buffer.pkl",
+                       "replay_episodes.npz"):  # an older build's files in the workdir itself
+            (self.workdir / legacy).unlink(missing_ok=True)
 
     def _policy(self, agent: Any, deterministic: bool) -> Callable[[np.ndarray], np.ndarray]:
         """Raw observations in, actions out (normalised first where the agent trained so)."""
@@ -316,11 +328,12 @@ class Builder:
             raise OPPOError(f"{self.workdir} holds a {state.algorithm.upper()} build; resume it "
                             f"with --algorithm {state.algorithm}, or delete that folder to "
                             "start afresh")
-        replay = _load_episodes(self.workdir / "replay_episodes.npz")
+        files = self.workdir / state.checkpoint
+        replay = _load_episodes(files / "replay_episodes.npz")
         make_env(self.task.env_id).close()  # a clear error before SB3 builds anything
         venv = DummyVecEnv([lambda: EpisodeRecorder(gym.make(self.task.env_id), replay)]
                            * b.n_envs)
-        agent = self._agent(venv)
+        agent = self._agent(venv, files)
         saved = state.trained_steps
         while not state.medium_reached:
             if state.trained_steps >= b.max_train_steps:

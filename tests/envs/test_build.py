@@ -64,11 +64,58 @@ def test_an_interrupted_build_resumes(built, tmp_path, monkeypatch):
     assert agent.num_timesteps == state.trained_steps
     # PPO's observation normalisation comes back with it (fresh statistics are 0 / 1)
     assert not list((root / "work").glob("*.tmp*"))  # every checkpoint file renamed into place
-    stats = np.load(root / "work" / "normalisation.npz")
+    assert [p.name for p in (root / "work").glob("checkpoint-*")] == [state.checkpoint]
+    stats = np.load(root / "work" / state.checkpoint / "normalisation.npz")
     restored = agent.get_vec_normalize_env().obs_rms
     assert not np.allclose(stats["obs_rms_mean"], 0) and not np.allclose(stats["obs_rms_var"], 1)
     assert np.array_equal(restored.mean, stats["obs_rms_mean"])
     assert np.array_equal(restored.var, stats["obs_rms_var"])
+
+
+def test_an_interrupted_checkpoint_leaves_the_previous_one_in_use(built, tmp_path,
+                                                                     monkeypatch):
+    import shutil
+    from dataclasses import replace
+
+    import oppo_sb.envs.build as build
+
+    _, _, _, root = built
+    shutil.copytree(root / "work", tmp_path / "work")
+    builder = Builder("pointgoal", TINY_BUDGET, seed=0, workdir=tmp_path / "work")
+    agent, replay, state = builder.train_to_medium()
+
+    def crash(*args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(build, "_save_episodes", crash)  # after the agent, before the state
+    later = replace(state, trained_steps=state.trained_steps + 500, evaluations=[])
+    with pytest.raises(KeyboardInterrupt):
+        builder._checkpoint(agent, later, replay)
+    assert builder._state() == state  # the complete checkpoint is still the one in use
+    monkeypatch.undo()
+    again, _, resumed = builder.train_to_medium()
+    assert resumed == state and again.num_timesteps == state.trained_steps
+    builder._checkpoint(agent, later, replay)  # a checkpoint replaces the half-written one
+    assert [p.name for p in (tmp_path / "work").glob("checkpoint-*")] == [later.checkpoint]
+    assert builder._state().trained_steps == later.trained_steps
+
+
+def test_a_build_that_checkpointed_into_the_workdir_itself_resumes(built, tmp_path):
+    import json
+    import shutil
+
+    _, _, _, root = built
+    state = json.loads((root / "work" / "state.json").read_text())
+    for f in (root / "work" / state.pop("checkpoint")).iterdir():
+        shutil.copy(f, tmp_path / f.name)  # the layout of builds before checkpoint folders
+    (tmp_path / "state.json").write_text(json.dumps(state))
+    builder = Builder("pointgoal", TINY_BUDGET, seed=0, workdir=tmp_path)
+    agent, replay, resumed = builder.train_to_medium()
+    assert resumed.trained_steps == agent.num_timesteps == state["trained_steps"]
+    assert len(replay) > 0
+    builder._checkpoint(agent, resumed, replay)  # moves it into a checkpoint folder
+    assert not (tmp_path / "behaviour.zip").exists()
+    assert (tmp_path / builder._state().checkpoint / "behaviour.zip").exists()
 
 
 def test_sac_behaviour_policy(tmp_path, monkeypatch):
@@ -79,7 +126,7 @@ def test_sac_behaviour_policy(tmp_path, monkeypatch):
     out = builder.build(["medium"])
     assert builder._state().medium_reached
     assert "SB3 SAC" in out["medium"].storage.metadata["description"]
-    assert (tmp_path / "w" / "replay_buffer.pkl").exists()
+    assert (tmp_path / "w" / builder._state().checkpoint / "replay_buffer.pkl").exists()
     with pytest.raises(OPPOError, match="unknown behaviour algorithm 'td3'; choose ppo or sac"):
         Builder("pointgoal", replace(TINY_BUDGET, algorithm="td3"))
     # the SAC checkpoint is not resumed by PPO
