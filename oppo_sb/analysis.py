@@ -67,6 +67,8 @@ def context_use(model: Any, data: TrajectoryDataset, windows: int = 1000, seed: 
     embedding, a shuffled one and the deployment context (dropout off)."""
     import torch
 
+    from oppo_sb.oppo import him_loss
+
     rng = np.random.default_rng(seed)
     batch = model._to_torch(data.sample_windows(rng, windows, model.config.context_len))
     own = model._encode_batch(batch, chunk)
@@ -81,9 +83,9 @@ def context_use(model: Any, data: TrajectoryDataset, windows: int = 1000, seed: 
             part = slice(k, k + chunk)
             predicted = model.policy(batch.states[part], batch.actions[part], z[part],
                                      batch.timesteps[part], batch.mask[part])
-            weights = batch.mask[part].unsqueeze(-1).to(predicted.dtype)
-            total += float(((predicted - batch.actions[part]).pow(2) * weights).sum())
-        return total / (float(batch.mask.sum()) * batch.actions.shape[-1])
+            steps = float(batch.mask[part].sum())
+            total += steps * float(him_loss(predicted, batch.actions[part], batch.mask[part]))
+        return total / float(batch.mask.sum())
 
     actions = batch.actions[batch.mask]
     return ContextUse(error(own), error(shuffled), error(deployed),
