@@ -7,13 +7,15 @@
     python benchmarks/harness.py run --datasets hopper-medium --methods oppo \
         --variant z_dim=8 --variant alpha=0.1                    # appendix vs public code
     python benchmarks/harness.py table                           # rewrites RESULTS.md
+    python benchmarks/harness.py context-use     # older OPPO rows: how much the policy reads z
 
 Every method sees the same dataset, the same scripted labels (by seed and count), the same
 number of gradient steps and the same 10 evaluation episodes (env seeds 1000..1009) with its
 final policy. Each finished run appends one JSON line to benchmarks/results.jsonl; a rerun
 skips what is already there. OPPO runs add rows for the policy conditioned on the best and
 the worst dataset segment's embedding (``oppo@z_high``, ``oppo@z_low``) and, for seed 0, the
-z-space percentile (``zspace``). d3rlpy (IQL, DT, BC) runs in its own environment
+z-space percentile (``zspace``); every OPPO row carries ``context_use``, the policy's action
+error with each window's own embedding, another window's and z*. d3rlpy (IQL, DT, BC) runs in its own environment
 (.venv-d3rlpy, see benchmarks/minari_consumers.sh) through benchmarks/d3rlpy_baselines.py.
 """
 
@@ -71,6 +73,13 @@ def label_tag(spec: dict[str, Any], seed: bool = True) -> str:
     k = spec.get("segment_len", SEGMENT_LEN)
     return (f"l{spec['labels']}" + (f"-s{spec['seed']}" if seed else "")
             + (f"-k{k}" if k != SEGMENT_LEN else ""))
+
+
+def model_path(spec: dict[str, Any]) -> Path:
+    """Where an OPPO run keeps its final model."""
+    name = f"{spec['method']}{'[' + spec['variant'] + ']' if spec['variant'] else ''}"
+    return RUNS / slug(spec["dataset"]) / f"{name}-{label_tag(spec)}-{spec['steps']}-" \
+        f"{spec['preset']}.zip"
 
 
 def load_results(path: Path | None = None) -> list[dict[str, Any]]:
@@ -175,9 +184,7 @@ def job_oppo(spec: dict[str, Any]) -> list[dict[str, Any]]:
                  device="cpu")
     model.learn(data, prefs, spec["steps"], log_interval=0)
     wall = time.perf_counter() - started
-    name = f"{spec['method']}{'[' + spec['variant'] + ']' if spec['variant'] else ''}"
-    model.save(RUNS / slug(spec["dataset"]) / f"{name}-{label_tag(spec)}-"
-               f"{spec['steps']}-{spec['preset']}.zip")
+    model.save(model_path(spec))
     env_id = data.env_spec.id
     returns, successes = evaluate_episodes(model, env_id, EVAL_EPISODES, EVAL_SEED,
                                            n_envs=EVAL_EPISODES)
@@ -325,6 +332,34 @@ def command_run(args: argparse.Namespace) -> None:
         list(pool.map(one, specs))
 
 
+def command_context_use(args: argparse.Namespace) -> None:
+    """Add the context-use figures to finished OPPO rows that lack them (runs from before
+    the harness recorded them), computed from each run's saved final model."""
+    import torch
+
+    from oppo_sb import OPPO
+    from oppo_sb.analysis import context_use
+    from oppo_sb.data import as_trajectory_dataset
+
+    torch.set_num_threads(args.threads)
+    rows = load_results()
+    todo = [r for r in rows if r["method"] in ("oppo", "oppo-a") and "context_use" not in r
+            and model_path(r).exists()]
+    data: dict[str, Any] = {}
+    for row in todo:
+        if row["dataset"] not in data:
+            data[row["dataset"]] = as_trajectory_dataset(f"minari:{row['dataset']}")
+        model = OPPO.load(model_path(row), device="cpu")
+        row["context_use"] = dataclasses.asdict(context_use(model, data[row["dataset"]]))
+        print(f"{row['method']} {row['dataset']} seed {row['seed']} {row['variant']}: "
+              f"{row['context_use']}", flush=True)
+    with _append_lock:
+        tmp = RESULTS.with_name(RESULTS.name + ".tmp")
+        tmp.write_text("".join(json.dumps(r) + "\n" for r in rows))
+        os.replace(tmp, RESULTS)
+    print(f"{len(todo)} rows updated", flush=True)
+
+
 def command_job(args: argparse.Namespace) -> None:
     print(json.dumps(run_job(json.loads(args.spec))))
 
@@ -348,7 +383,10 @@ def main() -> None:
     job.add_argument("spec")
     table = sub.add_parser("table", help="rewrite benchmarks/RESULTS.md")
     table.add_argument("--output", type=Path, default=HERE / "RESULTS.md")
-    for p in (run, table):
+    use = sub.add_parser("context-use", help="add context-use figures to older OPPO rows "
+                         "from their saved models (run while no 'run' is appending)")
+    use.add_argument("--threads", type=int, default=1)
+    for p in (run, table, use):
         p.add_argument("--results", type=Path, default=RESULTS, help="the results file")
     args = parser.parse_args()
     if args.command != "job":
@@ -357,6 +395,8 @@ def main() -> None:
         command_run(args)
     elif args.command == "job":
         command_job(args)
+    elif args.command == "context-use":
+        command_context_use(args)
     else:
         from tables import write_tables  # benchmarks/tables.py
 

@@ -109,3 +109,25 @@ def test_context_use_gets_a_table(tmp_path):
     tables.write_tables(rows, out)
     assert "| hopper-medium | OPPO | 1000 | - | 0.1000 | 0.3000 | 0.2500 | 0.4000 | 2 |" \
         in out.read_text()
+
+
+def test_context_use_backfill_adds_the_field_from_saved_models(tmp_path, monkeypatch,
+                                                               trained, dataset):
+    import argparse
+
+    import oppo_sb.data
+
+    monkeypatch.setattr(harness, "RESULTS", tmp_path / "r.jsonl")
+    monkeypatch.setattr(harness, "RUNS", tmp_path / "runs")
+    monkeypatch.setattr(oppo_sb.data, "as_trajectory_dataset", lambda spec: dataset)
+    old, done, other = _row("oppo", 0, 50.0), {**_row("oppo", 1, 40.0), "context_use": {}}, \
+        _row("bc", 0, 30.0)
+    missing = _row("oppo", 2, 45.0)  # its model is gone: left as it is
+    harness.model_path(old).parent.mkdir(parents=True)
+    trained.save(harness.model_path(old))
+    harness.append_results([old, done, other, missing])
+    harness.command_context_use(argparse.Namespace(threads=1))
+    rows = harness.load_results()
+    assert [r["seed"] for r in rows] == [0, 1, 0, 2]
+    assert set(rows[0]["context_use"]) == {"own", "shuffled", "deployed", "action_variance"}
+    assert rows[1] == done and rows[2] == other and rows[3] == missing
