@@ -15,8 +15,9 @@ final policy. Each finished run appends one JSON line to benchmarks/results.json
 skips what is already there. OPPO runs add rows for the policy conditioned on the best and
 the worst dataset segment's embedding (``oppo@z_high``, ``oppo@z_low``) and, for seed 0, the
 z-space percentile (``zspace``); every OPPO row carries ``context_use``, the policy's action
-error with each window's own embedding, another window's and z*. d3rlpy (IQL, DT, BC) runs in its own environment
-(.venv-d3rlpy, see benchmarks/minari_consumers.sh) through benchmarks/d3rlpy_baselines.py.
+error with each window's own embedding, another window's and z*. d3rlpy (IQL, DT, BC) runs
+in its own environment (.venv-d3rlpy, see benchmarks/minari_consumers.sh) through
+benchmarks/d3rlpy_baselines.py.
 """
 
 from __future__ import annotations
