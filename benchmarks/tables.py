@@ -113,8 +113,10 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str) -> list[
                for group in [select(used, dataset=d, method=m, labels=n, variant=v)]],
               used, "MSE per action dimension of the final policy (dropout off) reconstructing "
               "each window's actions from its own embedding (the training condition), from "
-              "another window's, and from the deployment context z*. Own close to shuffled "
-              "means the actions barely depend on z, so no context can steer the policy.")
+              "another window's, and from the deployment context z*, averaged over seeds. Own "
+              "close to shuffled means the actions barely depend on z, so no context can "
+              "steer the policy; z* well above shuffled means z* lies where the policy saw no "
+              "embedding.")
     spaces = [r for r in rows if r["method"] == "zspace"]
     if spaces:
         out.extend(["### z-space: where z* sits among 1000 dataset windows (seed 0)", "",
