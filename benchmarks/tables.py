@@ -116,7 +116,8 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str) -> list[
               "another window's, and from the deployment context z*, averaged over seeds. Own "
               "close to shuffled means the actions barely depend on z, so no context can "
               "steer the policy; z* well above shuffled means z* lies where the policy saw no "
-              "embedding.")
+              "embedding. Runs older than the field got it from their saved final model "
+              "with `python benchmarks/harness.py context-use`.")
     spaces = [r for r in rows if r["method"] == "zspace"]
     if spaces:
         out.extend(["### z-space: where z* sits among 1000 dataset windows (seed 0)", "",
