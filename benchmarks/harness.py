@@ -354,7 +354,7 @@ def command_context_use(args: argparse.Namespace) -> None:
         row["context_use"] = dataclasses.asdict(context_use(model, data[row["dataset"]]))
         print(f"{row['method']} {row['dataset']} seed {row['seed']} {row['variant']}: "
               f"{row['context_use']}", flush=True)
-    with _append_lock:
+    if todo:  # rewritten whole, then renamed into place; no 'run' may append meanwhile
         tmp = RESULTS.with_name(RESULTS.name + ".tmp")
         tmp.write_text("".join(json.dumps(r) + "\n" for r in rows))
         os.replace(tmp, RESULTS)
