@@ -204,7 +204,8 @@ def job_oppo(spec: dict[str, Any]) -> list[dict[str, Any]]:
         if spec["seed"] == 0:
             space = z_space(model, data, segments=1000, seed=0)
             FIGURES.mkdir(exist_ok=True)
-            figure = FIGURES / f"zspace-{slug(spec['dataset'])}-{label_tag(spec, seed=False)}.png"
+            figure = FIGURES / (f"zspace-{slug(spec['dataset'])}-{label_tag(spec, seed=False)}-"
+                                f"{spec['steps']}-{spec['preset']}.png")
             try:
                 plot_z_space(space, figure, title=f"{spec['dataset']}: z* among 1000 windows")
                 picture: str | None = str(figure.relative_to(HERE))
