@@ -84,21 +84,26 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str) -> list[
           [[d, *(cell(select(used, dataset=d, method=m)) for m in contexts)] for d in datasets],
           used)
     used = [r for r in base if r["method"] in ("oppo", "oppo-a")]
-    block("(c) OPPO against OPPO-a (no preference gradient into the encoder, alpha = 0)",
-          ["dataset", "OPPO", "OPPO-a"],
-          [[d, *(cell(select(used, dataset=d, method=m)) for m in ("oppo", "oppo-a"))]
-           for d in datasets], used)
+    # (c) to (e) compare within a budget: where it has no OPPO-a row, one label count or no
+    # variant, there is nothing to compare and the table is left out.
+    if any(r["method"] == "oppo-a" for r in used):
+        block("(c) OPPO against OPPO-a (no preference gradient into the encoder, alpha = 0)",
+              ["dataset", "OPPO", "OPPO-a"],
+              [[d, *(cell(select(used, dataset=d, method=m)) for m in ("oppo", "oppo-a"))]
+               for d in datasets], used)
     oppo = [r for r in rows if r["method"] == "oppo" and r["variant"] == ""]
     counts = sorted({r["labels"] for r in oppo})
-    block("(d) Number of labels", ["dataset", *(f"{n} labels" for n in counts)],
-          [[d, *(cell(select(oppo, dataset=d, labels=n)) for n in counts)] for d in datasets],
-          oppo)
+    if len(counts) > 1:
+        block("(d) Number of labels", ["dataset", *(f"{n} labels" for n in counts)],
+              [[d, *(cell(select(oppo, dataset=d, labels=n)) for n in counts)]
+               for d in datasets], oppo)
     variants = ["", *sorted({r["variant"] for r in rows if r["variant"]})]
     tuned = [r for r in rows if r["method"] == "oppo" and r["labels"] == DEFAULT_LABELS]
-    block("(e) Hyperparameters: the appendix (z_dim 16, alpha 0.5) against the public code",
-          ["dataset", *(v or "z_dim=16, alpha=0.5" for v in variants)],
-          [[d, *(cell(select(tuned, dataset=d, variant=v)) for v in variants)]
-           for d in datasets], tuned)
+    if len(variants) > 1:
+        block("(e) Hyperparameters: the appendix (z_dim 16, alpha 0.5) against the public code",
+              ["dataset", *(v or "z_dim=16, alpha=0.5" for v in variants)],
+              [[d, *(cell(select(tuned, dataset=d, variant=v)) for v in variants)]
+               for d in datasets], tuned)
     used = [r for r in rows if "context_use" in r and r["method"] in ("oppo", "oppo-a")]
     if used:
         keys = sorted({(r["dataset"], r["method"], r["labels"], r["variant"]) for r in used})

@@ -81,6 +81,18 @@ def test_tables_have_every_claim_and_the_command(tmp_path):
     assert "python benchmarks/harness.py run" in text and "test cpu" in text
 
 
+def test_a_budget_without_ablations_leaves_their_tables_out(tmp_path):
+    longer = [{**_row(m, 0, 40.0), "steps": 10_000} for m in ("oppo", "iql+r", "dt+r")]
+    out = tmp_path / "RESULTS.md"
+    tables.write_tables([_row("oppo", 0, 50.0), _row("oppo-a", 0, 30.0),
+                         _row("oppo", 0, 20.0, labels=500), *longer], out)
+    short, long = out.read_text().split("## Budget: 10000")
+    assert "(c)" in short and "(d)" in short and "(e)" not in short  # no variant run
+    assert "(a)" in long and "(b)" in long
+    for title in ("(c)", "(d)", "(e)"):
+        assert title not in long
+
+
 @pytest.mark.parametrize("bad", ["ppo"])
 def test_unknown_method_is_refused(bad, tmp_path, monkeypatch):
     monkeypatch.setattr(sys, "argv", ["harness.py", "run", "--methods", bad, "--results",
