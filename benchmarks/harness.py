@@ -76,11 +76,16 @@ def label_tag(spec: dict[str, Any], seed: bool = True) -> str:
             + (f"-k{k}" if k != SEGMENT_LEN else ""))
 
 
+def run_tag(spec: dict[str, Any], seed: bool = True) -> str:
+    """Labels, budget and preset as one file-name part, so runs that differ in any of them
+    never share a model file or a figure."""
+    return f"{label_tag(spec, seed)}-{spec['steps']}-{spec['preset']}"
+
+
 def model_path(spec: dict[str, Any]) -> Path:
     """Where an OPPO run keeps its final model."""
     name = f"{spec['method']}{'[' + spec['variant'] + ']' if spec['variant'] else ''}"
-    return RUNS / slug(spec["dataset"]) / f"{name}-{label_tag(spec)}-{spec['steps']}-" \
-        f"{spec['preset']}.zip"
+    return RUNS / slug(spec["dataset"]) / f"{name}-{run_tag(spec)}.zip"
 
 
 def load_results(path: Path | None = None) -> list[dict[str, Any]]:
@@ -204,8 +209,7 @@ def job_oppo(spec: dict[str, Any]) -> list[dict[str, Any]]:
         if spec["seed"] == 0:
             space = z_space(model, data, segments=1000, seed=0)
             FIGURES.mkdir(exist_ok=True)
-            figure = FIGURES / (f"zspace-{slug(spec['dataset'])}-{label_tag(spec, seed=False)}-"
-                                f"{spec['steps']}-{spec['preset']}.png")
+            figure = FIGURES / f"zspace-{slug(spec['dataset'])}-{run_tag(spec, seed=False)}.png"
             try:
                 plot_z_space(space, figure, title=f"{spec['dataset']}: z* among 1000 windows")
                 picture: str | None = str(figure.relative_to(HERE))
