@@ -12,12 +12,14 @@
 Every method sees the same dataset, the same scripted labels (by seed and count), the same
 number of gradient steps and the same 10 evaluation episodes (env seeds 1000..1009) with its
 final policy. Each finished run appends one JSON line to benchmarks/results.jsonl; a rerun
-skips what is already there. OPPO runs add rows for the policy conditioned on the best and
-the worst dataset segment's embedding (``oppo@z_high``, ``oppo@z_low``) and, for seed 0, the
-z-space percentile (``zspace``); every OPPO row carries ``context_use``, the policy's action
-error with each window's own embedding, another window's and z*. d3rlpy (IQL, DT, BC) runs
-in its own environment (.venv-d3rlpy, see benchmarks/minari_consumers.sh) through
-benchmarks/d3rlpy_baselines.py.
+skips what is already there. Rows carry their dataset's episode and step counts and mean
+return (``data``), and a run on another build of a dataset (a rebuild from the same recipe
+on another machine gave other data) is refused rather than mixed into its table. OPPO runs
+add rows for the policy conditioned on the best and the worst dataset segment's embedding
+(``oppo@z_high``, ``oppo@z_low``) and, for seed 0, the z-space percentile (``zspace``);
+every OPPO row carries ``context_use``, the policy's action error with each window's own
+embedding, another window's and z*. d3rlpy (IQL, DT, BC) runs in its own environment
+(.venv-d3rlpy, see benchmarks/minari_consumers.sh) through benchmarks/d3rlpy_baselines.py.
 """
 
 from __future__ import annotations
@@ -61,6 +63,33 @@ PRESETS: dict[str, dict[str, Any]] = {
 SEGMENT_LEN = 20
 """Preference segment length unless --segment-len says otherwise (rows without the field
 were labelled with it)."""
+
+
+def data_stamp(dataset: str) -> dict[str, Any]:
+    """What tells one build of a dataset from another: a rebuild from the same recipe on
+    another machine gave other data, sometimes with the same episode and step counts (a
+    halfcheetah episode always lasts 1000 steps), hence the mean return as well."""
+    import numpy as np
+
+    from oppo_sb.data import load_minari
+
+    data = load_minari(dataset)
+    returns = [float(np.sum(e.rewards)) for e in data.iterate_episodes()]
+    return {"episodes": int(data.total_episodes), "steps": int(data.total_steps),
+            "return_mean": round(float(np.mean(returns)), 1)}
+
+
+def check_same_data(rows: list[dict[str, Any]], dataset: str, stamp: dict[str, Any]) -> None:
+    """Refuse to add rows on data other than the rows already in the results file used."""
+    def say(d: dict[str, Any]) -> str:
+        return f"{d['episodes']} episodes, {d['steps']} steps, mean return {d['return_mean']}"
+
+    for row in rows:
+        if row["dataset"] == dataset and row.get("data", stamp) != stamp:
+            raise SystemExit(
+                f"{RESULTS.name} holds {dataset} rows measured on another build of it "
+                f"({say(row['data'])}; this one: {say(stamp)}); pass --results <new file> "
+                "to start a table for this build")
 
 
 def run_key(spec: dict[str, Any]) -> tuple[Any, ...]:
@@ -168,7 +197,7 @@ def _score_row(spec: dict[str, Any], method: str, returns: list[float], wall: fl
     mean, std = float(np.mean(returns)), float(np.std(returns))
     norm = normalized_score(mean, refs)
     return {**{k: spec[k] for k in ("dataset", "seed", "steps", "labels", "variant", "preset",
-                                    "segment_len")},
+                                    "segment_len", "data")},
             "method": method, "score": mean, "score_std": std, "normalized": norm,
             "normalized_std": None if refs is None else 100 * std / (refs[1] - refs[0]),
             "returns": [float(r) for r in returns], "wall_s": round(wall, 1),
@@ -286,19 +315,24 @@ def run_job(spec: dict[str, Any]) -> list[dict[str, Any]]:
 
 # --------------------------------------------------------------------------------- driver
 def command_run(args: argparse.Namespace) -> None:
-    done = {run_key(r) for r in load_results() if r["method"] in METHODS}
-    specs = []
-    for dataset, method, labels, variant, seed in itertools.product(
-            args.datasets.split(","), args.methods.split(","),
-            [int(n) for n in args.labels.split(",")], args.variant or [""],
-            [int(s) for s in args.seeds.split(",")]):
+    methods = args.methods.split(",")
+    for method in methods:
         if method not in METHODS:
             raise SystemExit(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+    rows = load_results()
+    done = {run_key(r) for r in rows if r["method"] in METHODS}
+    stamps = {d: data_stamp(d) for d in args.datasets.split(",")}
+    for dataset, stamp in stamps.items():
+        check_same_data(rows, dataset, stamp)
+    specs = []
+    for dataset, method, labels, variant, seed in itertools.product(
+            stamps, methods, [int(n) for n in args.labels.split(",")], args.variant or [""],
+            [int(s) for s in args.seeds.split(",")]):
         if variant and method != "oppo":
             continue
         spec = {"method": method, "dataset": dataset, "seed": seed, "steps": args.steps,
                 "labels": labels, "variant": variant, "preset": args.preset,
-                "segment_len": args.segment_len, "threads": args.threads,
+                "segment_len": args.segment_len, "data": stamps[dataset], "threads": args.threads,
                 "machine": machine(), "date": datetime.date.today().isoformat(),
                 "command": "python benchmarks/harness.py " + shlex.join(sys.argv[1:])}
         if run_key(spec) in done:

@@ -11,9 +11,10 @@ from oppo_sb.errors import OPPOError
 
 @dataclass(frozen=True)
 class OPPOConfig:
-    """Hyperparameters of OPPO. Defaults follow the paper's appendix (Kang et al., 2023).
-
-    The public reference code uses ``z_dim=8`` and ``alpha=0.1``; both are fields here.
+    """Hyperparameters of OPPO. Defaults follow the paper's appendix (Kang et al., 2023),
+    except ``alpha``: the appendix says 0.5, the public reference code 0.1, and 0.1 scored
+    as well on locally built hopper-medium and better on hopper-medium-replay with every
+    seed (``benchmarks/RESULTS.md``, table e). The code's ``z_dim=8`` did not beat 16.
     Setting ``alpha=0`` gives the paper's "OPPO-a" ablation: the encoder gets no preference
     gradient, while ``z*`` is still learned by its own optimiser.
     """
@@ -40,7 +41,7 @@ class OPPOConfig:
     """Feed-forward activation: ``relu`` or ``gelu``."""
     z_dim: int = 16
     """Size of the hindsight context z and of z*."""
-    alpha: float = 0.5
+    alpha: float = 0.1
     """Weight of the preference (triplet) loss in the encoder/policy step; 0 is OPPO-a."""
     beta: float = 0.1
     """Weight of the norm loss (||z|| - 1)^2."""

@@ -39,6 +39,35 @@ def test_results_append_and_skip(tmp_path, monkeypatch):
     assert harness.run_key(_row("oppo", 1, 0.0)) in {harness.run_key(r) for r in loaded}
 
 
+def test_rows_of_another_build_of_a_dataset_are_not_mixed(tmp_path, monkeypatch):
+    monkeypatch.setattr(harness, "RESULTS", tmp_path / "r.jsonl")
+    built = {"episodes": 1031, "steps": 1_031_000, "return_mean": 3977.3}
+    rows = [{**_row("oppo", 0, 50.0), "data": built}, _row("bc", 0, 40.0),  # unstamped
+            {**_row("bc", 0, 40.0, dataset="walker2d-medium"), "data": {**built, "steps": 2}}]
+    harness.check_same_data(rows, "hopper-medium", dict(built))
+    rebuilt = {**built, "return_mean": 3757.6}  # same counts, other data
+    with pytest.raises(SystemExit, match=r"another build of it \(1031 episodes, 1031000 steps, "
+                       r"mean return 3977.3; this one: .* mean return 3757.6\); pass --results"):
+        harness.check_same_data(rows, "hopper-medium", rebuilt)
+
+
+def test_a_dataset_stamp_counts_and_averages_its_episodes(monkeypatch):
+    import oppo_sb.data
+
+    class Episode:
+        def __init__(self, rewards):
+            self.rewards = rewards
+
+    class Data:
+        total_episodes, total_steps = 2, 5
+
+        def iterate_episodes(self):
+            return iter([Episode([1.0, 2.0]), Episode([3.0, 4.0, 5.04])])
+
+    monkeypatch.setattr(oppo_sb.data, "load_minari", lambda spec: Data())
+    assert harness.data_stamp("x") == {"episodes": 2, "steps": 5, "return_mean": 7.5}
+
+
 def test_segment_length_separates_runs_and_label_files():
     default, longer = _row("oppo", 0, 0.0), {**_row("oppo", 0, 0.0), "segment_len": 50}
     assert harness.run_key(default) == harness.run_key({**default, "segment_len": 20})

@@ -28,7 +28,8 @@ def test_help_lists_every_command_and_config_field():
     train_help = invoke("train", "--help").output
     for flag in ("--z-dim", "--alpha", "--warmup-steps", "--resume", "--log-dir"):
         assert flag in train_help
-    assert "(default: 0.5)" in train_help
+    alpha_help = train_help[train_help.index("--alpha"):train_help.index("--beta")]
+    assert "(default: 0.1)" in alpha_help
 
 
 @pytest.fixture(scope="module")
