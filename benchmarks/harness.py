@@ -164,6 +164,12 @@ def oppo_config(spec: dict[str, Any]) -> dict[str, Any]:
     return values
 
 
+def figures_for(results: Path) -> Path:
+    """Where a results file's z-space figures go: benchmarks/figures for the main one, a
+    folder of its own for any other, so two tables never overwrite each other's pictures."""
+    return FIGURES if results.resolve() == HERE / "results.jsonl" else FIGURES / results.stem
+
+
 def slug(dataset: str) -> str:
     """A dataset alias or Minari id as one file-name component."""
     return dataset.replace("/", "_")
@@ -237,8 +243,9 @@ def job_oppo(spec: dict[str, Any]) -> list[dict[str, Any]]:
             rows.append(_score_row(spec, label, returns.tolist(), wall, data.ref_scores))
         if spec["seed"] == 0:
             space = z_space(model, data, segments=1000, seed=0)
-            FIGURES.mkdir(exist_ok=True)
-            figure = FIGURES / f"zspace-{slug(spec['dataset'])}-{run_tag(spec, seed=False)}.png"
+            folder = Path(spec.get("figures", FIGURES))
+            folder.mkdir(parents=True, exist_ok=True)
+            figure = folder / f"zspace-{slug(spec['dataset'])}-{run_tag(spec, seed=False)}.png"
             try:
                 plot_z_space(space, figure, title=f"{spec['dataset']}: z* among 1000 windows")
                 picture: str | None = str(figure.relative_to(HERE))
@@ -333,6 +340,7 @@ def command_run(args: argparse.Namespace) -> None:
         spec = {"method": method, "dataset": dataset, "seed": seed, "steps": args.steps,
                 "labels": labels, "variant": variant, "preset": args.preset,
                 "segment_len": args.segment_len, "data": stamps[dataset], "threads": args.threads,
+                "figures": str(figures_for(RESULTS)),
                 "machine": machine(), "date": datetime.date.today().isoformat(),
                 "command": "python benchmarks/harness.py " + shlex.join(sys.argv[1:])}
         if run_key(spec) in done:
@@ -440,7 +448,9 @@ def main() -> None:
     else:
         from tables import write_tables  # benchmarks/tables.py
 
-        write_tables(load_results(), args.output)
+        write_tables(load_results(), args.output,
+                     "python benchmarks/harness.py " + shlex.join(sys.argv[1:]),
+                     os.path.relpath(RESULTS.resolve(), ROOT))
 
 
 if __name__ == "__main__":

@@ -51,6 +51,12 @@ def test_rows_of_another_build_of_a_dataset_are_not_mixed(tmp_path, monkeypatch)
         harness.check_same_data(rows, "hopper-medium", rebuilt)
 
 
+def test_each_results_file_keeps_its_own_figures(tmp_path):
+    assert harness.figures_for(BENCHMARKS / "results.jsonl") == BENCHMARKS / "figures"
+    assert harness.figures_for(BENCHMARKS / "results-xeon.jsonl") \
+        == BENCHMARKS / "figures" / "results-xeon"
+
+
 def test_a_dataset_stamp_counts_and_averages_its_episodes(monkeypatch):
     import oppo_sb.data
 
@@ -108,6 +114,14 @@ def test_tables_have_every_claim_and_the_command(tmp_path):
     assert "| hopper-medium | 50.0 (n=1) | 40.0 (n=1) | - | - | - |" in text
     assert "| hopper-medium | 20.0 (n=1) | 50.0 (n=1) |" in text  # 500 vs 1000 labels
     assert "python benchmarks/harness.py run" in text and "test cpu" in text
+
+
+def test_each_table_reads_the_notes_named_after_it(tmp_path):
+    (tmp_path / "RESULTS-b_NOTES.md").write_text("About build b.")
+    tables.write_tables([_row("oppo", 0, 50.0)], tmp_path / "RESULTS-b.md")
+    tables.write_tables([_row("oppo", 0, 50.0)], tmp_path / "RESULTS.md")
+    assert "About build b." in (tmp_path / "RESULTS-b.md").read_text()
+    assert "About build b." not in (tmp_path / "RESULTS.md").read_text()
 
 
 def test_a_budget_without_ablations_leaves_their_tables_out(tmp_path):
