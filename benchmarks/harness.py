@@ -135,6 +135,11 @@ def append_results(rows: list[dict[str, Any]], path: Path | None = None) -> None
         os.fsync(fh.fileno())
 
 
+def invocation() -> str:
+    """This run's command line, as the tables print it."""
+    return "python benchmarks/harness.py " + shlex.join(sys.argv[1:])
+
+
 def machine() -> str:
     cpu = platform.processor() or platform.machine()
     try:
@@ -342,7 +347,7 @@ def command_run(args: argparse.Namespace) -> None:
                 "segment_len": args.segment_len, "data": stamps[dataset], "threads": args.threads,
                 "figures": str(figures_for(RESULTS)),
                 "machine": machine(), "date": datetime.date.today().isoformat(),
-                "command": "python benchmarks/harness.py " + shlex.join(sys.argv[1:])}
+                "command": invocation()}
         if run_key(spec) in done:
             print(f"skip {method} {dataset} seed {seed} (in {RESULTS})", flush=True)
             continue
@@ -448,8 +453,7 @@ def main() -> None:
     else:
         from tables import write_tables  # benchmarks/tables.py
 
-        write_tables(load_results(), args.output,
-                     "python benchmarks/harness.py " + shlex.join(sys.argv[1:]),
+        write_tables(load_results(), args.output, invocation(),
                      os.path.relpath(RESULTS.resolve(), ROOT))
 
 
