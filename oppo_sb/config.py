@@ -13,8 +13,9 @@ from oppo_sb.errors import OPPOError
 class OPPOConfig:
     """Hyperparameters of OPPO. Defaults follow the paper's appendix (Kang et al., 2023),
     except ``alpha``: the appendix says 0.5, the public reference code 0.1, and 0.1 scored
-    as well on locally built hopper-medium and better on hopper-medium-replay with every
-    seed (``benchmarks/RESULTS.md``, table e). The code's ``z_dim=8`` did not beat 16.
+    as well on locally built hopper-medium and better on hopper-medium-replay, on two builds
+    of each (``benchmarks/RESULTS.md`` table e, ``benchmarks/RESULTS-xeon.md``; elsewhere
+    level, except walker2d-medium, where 0.5 led). The code's ``z_dim=8`` did not beat 16.
     Setting ``alpha=0`` gives the paper's "OPPO-a" ablation: the encoder gets no preference
     gradient, while ``z*`` is still learned by its own optimiser.
     """
