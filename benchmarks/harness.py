@@ -42,7 +42,8 @@ from typing import Any
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
-RESULTS = HERE / "results.jsonl"
+MAIN_RESULTS = HERE / "results.jsonl"
+RESULTS = MAIN_RESULTS  # --results replaces it
 RUNS = HERE / "runs"
 FIGURES = HERE / "figures"
 D3RLPY_PYTHON = ROOT / ".venv-d3rlpy" / "bin" / "python"
@@ -72,8 +73,12 @@ def data_stamp(dataset: str) -> dict[str, Any]:
     import numpy as np
 
     from oppo_sb.data import load_minari
+    from oppo_sb.errors import OPPOError
 
-    data = load_minari(dataset)
+    try:
+        data = load_minari(dataset)
+    except OPPOError as exc:  # unknown id or alias, not built: one line, not a traceback
+        raise SystemExit(str(exc)) from None
     returns = [float(np.sum(e.rewards)) for e in data.iterate_episodes()]
     return {"episodes": int(data.total_episodes), "steps": int(data.total_steps),
             "return_mean": round(float(np.mean(returns)), 1)}
@@ -172,7 +177,7 @@ def oppo_config(spec: dict[str, Any]) -> dict[str, Any]:
 def figures_for(results: Path) -> Path:
     """Where a results file's z-space figures go: benchmarks/figures for the main one, a
     folder of its own for any other, so two tables never overwrite each other's pictures."""
-    return FIGURES if results.resolve() == HERE / "results.jsonl" else FIGURES / results.stem
+    return FIGURES if results.resolve() == MAIN_RESULTS else FIGURES / results.stem
 
 
 def slug(dataset: str) -> str:
@@ -248,7 +253,7 @@ def job_oppo(spec: dict[str, Any]) -> list[dict[str, Any]]:
             rows.append(_score_row(spec, label, returns.tolist(), wall, data.ref_scores))
         if spec["seed"] == 0:
             space = z_space(model, data, segments=1000, seed=0)
-            folder = Path(spec.get("figures", FIGURES))
+            folder = Path(spec["figures"])
             folder.mkdir(parents=True, exist_ok=True)
             figure = folder / f"zspace-{slug(spec['dataset'])}-{run_tag(spec, seed=False)}.png"
             try:

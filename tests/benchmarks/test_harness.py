@@ -74,6 +74,14 @@ def test_a_dataset_stamp_counts_and_averages_its_episodes(monkeypatch):
     assert harness.data_stamp("x") == {"episodes": 2, "steps": 5, "return_mean": 7.5}
 
 
+def test_an_unknown_dataset_is_one_line(tmp_path, monkeypatch):
+    monkeypatch.setattr(sys, "argv", ["harness.py", "run", "--datasets", "nosuch-medium",
+                                      "--results", str(tmp_path / "r.jsonl")])
+    with pytest.raises(SystemExit, match="unknown dataset alias 'nosuch-medium'"):
+        harness.main()
+    assert not (tmp_path / "r.jsonl").exists()
+
+
 def test_segment_length_separates_runs_and_label_files():
     default, longer = _row("oppo", 0, 0.0), {**_row("oppo", 0, 0.0), "segment_len": 50}
     assert harness.run_key(default) == harness.run_key({**default, "segment_len": 20})
