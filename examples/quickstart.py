@@ -25,3 +25,16 @@ mean, std = evaluate_policy(model, env, n_eval_episodes=20)
 returns = dataset.episode_returns()
 print(f"policy under z*: {mean:.1f} +- {std:.1f}   dataset: best {returns.max():.1f}, "
       f"mean {returns.mean():.1f}, worst {returns.min():.1f}")
+
+# The loop an SB3 user writes first: the model keeps the last K steps itself; tell it where an
+# episode starts with model.reset() (or predict(obs, episode_start=True)).
+single = gym.make("oppo_sb/PointGoal-v0")
+obs, _ = single.reset(seed=0)
+model.reset()
+total, done = 0.0, False
+while not done:
+    action, _ = model.predict(obs)
+    obs, reward, terminated, truncated, _ = single.step(action)
+    total += float(reward)
+    done = terminated or truncated
+print(f"one episode in a plain predict loop: {total:.1f}")

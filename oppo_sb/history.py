@@ -35,6 +35,9 @@ class ContextBuffer:
         return cls(observations.astype(np.float32), actions.astype(np.float32),
                    timesteps.astype(np.int64), lengths.astype(np.int64))
 
+    def copy(self) -> ContextBuffer:
+        return ContextBuffer.from_state(self.as_state())
+
     def as_state(self) -> tuple[np.ndarray, ...]:
         return self.observations, self.actions, self.timesteps, self.lengths
 

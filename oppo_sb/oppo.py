@@ -39,6 +39,8 @@ from oppo_sb.save_util import box_from_json, box_to_json, model_path, read_model
 
 HISTORY_KEYS = ("observation", "action", "timestep", "mask")
 """Keys of the observation dict that ``oppo_sb.envs.HistoryWrapper`` produces."""
+PENDING_CALLS = 8
+"""Stateless predict calls whose state may still come back as an explicit-state loop's."""
 HELD_OUT_EVAL_PAIRS = 512
 """Held-out pairs scored at each log dump (a fixed subset keeps logging cheap)."""
 
@@ -141,6 +143,10 @@ class OPPO:
         self._custom_logger = False
         self._logger: Logger | None = None
         self._context: torch.Tensor | None = None
+        self._history: ContextBuffer | None = None
+        """The rolling history of stateless ``predict`` calls (the batch last seen)."""
+        self._pending: list[tuple[tuple[np.ndarray, ...], ContextBuffer | None]] = []
+        """(state returned, history before) of the latest stateless calls, newest last."""
 
         obs_dim, act_dim = observation_space.shape[0], action_space.shape[0]
         self.state_mean = np.zeros(obs_dim, np.float32)
@@ -215,6 +221,7 @@ class OPPO:
             self.env_id = data.env_spec.id
             if self.env is None:
                 self._env_spec = data.env_spec
+        self.reset()  # actions from before training are no history of this policy
         train_prefs, val_prefs = prefs.train_val_split(self.config.pref_val_fraction, self.seed)
         if reset_num_timesteps:
             self.num_timesteps = 0
@@ -404,14 +411,20 @@ class OPPO:
 
     # ------------------------------------------------------------------------------ predict
     def predict(self, observation: Any, state: tuple[np.ndarray, ...] | None = None,
-                episode_start: np.ndarray | None = None, deterministic: bool = True,
+                episode_start: Any = None, deterministic: bool = True,
                 context: np.ndarray | None = None) -> tuple[np.ndarray, tuple[np.ndarray, ...]
                                                             | None]:
         """Action for one observation (S,) or a VecEnv batch (N, S), as SB3's ``predict``.
 
-        The K-step history travels in ``state`` (arrays: observations, actions, timesteps,
-        lengths); rows whose ``episode_start`` is set are cleared before the observation is
-        added. Observations from ``HistoryWrapper`` carry their own history and return
+        The policy acts on the last K steps. With ``state`` (arrays: observations, actions,
+        timesteps, lengths, as returned by the previous call) that history is the caller's
+        and the model keeps nothing. With ``state=None`` the model continues its own history
+        of the batch it last saw, so a plain ``action, _ = model.predict(obs)`` loop acts as
+        the state path does; call :meth:`reset` (or pass ``episode_start=True``) at each
+        ``env.reset()``. Either way, rows whose ``episode_start`` is set are cleared before
+        the observation is added. The model's own history also starts afresh when the batch
+        size changes and when a row reaches ``config.max_timestep`` steps (no episode is
+        longer). Observations from ``HistoryWrapper`` carry their own history and return
         ``state=None``. The policy is deterministic, so ``deterministic`` changes nothing.
         """
         if isinstance(observation, dict):
@@ -419,26 +432,61 @@ class OPPO:
         obs = np.asarray(observation, dtype=np.float32)
         obs_dim = self.observation_space.shape[0]
         single = obs.ndim == 1
-        if obs.shape[-1:] != (obs_dim,) or obs.ndim not in (1, 2):
+        if obs.shape[-1:] != (obs_dim,) or obs.ndim not in (1, 2) or obs.size == 0:
             raise OPPOError(f"observation has shape {obs.shape}; expected ({obs_dim},) or "
                             f"(n_envs, {obs_dim})")
         obs = obs.reshape(-1, obs_dim)
+        starts = _episode_starts(episode_start, len(obs))
         if state is None:
-            buffer = ContextBuffer.empty(len(obs), self.config.context_len, obs_dim,
-                                         self.action_space.shape[0])
+            before = None if self._history is None else self._history.copy()
+            buffer = self._own_history(len(obs))
+            starts |= buffer.lengths >= self.config.max_timestep
         else:
+            self._disown(state)
             buffer = ContextBuffer.from_state(state)
-            if buffer.observations.shape[:2] != (len(obs), self.config.context_len):
+            if buffer.observations.shape[:2] != (len(obs), self.config.context_len) \
+                    or buffer.observations.shape[2:] != (obs_dim,) \
+                    or buffer.actions.shape[2:] != self.action_space.shape:
                 raise OPPOError(f"state holds {buffer.observations.shape[0]} envs of "
-                                f"{buffer.observations.shape[1]} steps but the observation "
-                                f"batch has {len(obs)} envs; pass state=None to start afresh")
-        if episode_start is not None:
-            buffer.clear(np.asarray(episode_start, dtype=bool).reshape(-1))
+                                f"{buffer.observations.shape[1]} steps but the model expects "
+                                f"{len(obs)} envs of {self.config.context_len} steps of its "
+                                "own sizes; pass state=None, episode_start=True to start afresh")
+        buffer.clear(starts)
         buffer.push(obs)
         actions = self._act(buffer.observations, buffer.actions, buffer.timesteps, buffer.mask,
                             context)
         buffer.record(actions)
-        return (actions[0] if single else actions), buffer.as_state()
+        out_state = buffer.as_state()
+        if state is None:  # the caller's copy never aliases the model's own history
+            out_state = tuple(a.copy() for a in out_state)
+            self._pending = [*self._pending[1 - PENDING_CALLS:], (out_state, before)]
+        return (actions[0] if single else actions), out_state
+
+    def _disown(self, state: tuple[np.ndarray, ...]) -> None:
+        """A recent stateless call's state came back: that call began the caller's own loop,
+        so its step is taken out of the model's history (and out of what later calls kept)."""
+        for k, (handed, before) in enumerate(self._pending):
+            if handed is state:
+                if k == len(self._pending) - 1:
+                    self._history = before
+                else:
+                    self._pending[k + 1] = (self._pending[k + 1][0], before)
+                del self._pending[k]
+                return
+
+    def reset(self) -> None:
+        """Forget the history of stateless :meth:`predict` calls: call it at ``env.reset()``
+        when acting with ``action, _ = model.predict(obs)``."""
+        self._history = None
+        self._pending = []
+
+    def _own_history(self, n_envs: int) -> ContextBuffer:
+        history = self._history
+        if history is None or len(history.lengths) != n_envs:
+            history = self._history = ContextBuffer.empty(
+                n_envs, self.config.context_len, self.observation_space.shape[0],
+                self.action_space.shape[0])
+        return history
 
     def _predict_history(self, observation: dict[str, Any], context: Any) -> np.ndarray:
         missing = [k for k in HISTORY_KEYS if k not in observation]
@@ -545,6 +593,22 @@ def _preference_accuracy(z_star: torch.Tensor, z_pos: torch.Tensor, z_neg: torch
         return float("nan")
     nearer = (z_pos - z_star).norm(dim=-1) < (z_neg - z_star).norm(dim=-1)
     return float(nearer[decided].float().mean())
+
+
+def _episode_starts(episode_start: Any, n_envs: int) -> np.ndarray:
+    """``predict``'s ``episode_start`` as (N,) bool: None, one flag for all envs, or one per env."""
+    if episode_start is None:
+        return np.zeros(n_envs, dtype=bool)
+    try:
+        starts = np.asarray(episode_start, dtype=bool).reshape(-1)
+    except (TypeError, ValueError):
+        starts = np.zeros(0, dtype=bool)
+    if starts.size == 1:
+        return np.full(n_envs, bool(starts[0]))
+    if starts.size != n_envs:
+        raise OPPOError(f"episode_start has {starts.size} entries for a batch of {n_envs} "
+                        "observations; give one flag per env")
+    return starts.copy()
 
 
 def _optimizer_tensors(prefix: str, optimizer: torch.optim.Optimizer) -> dict[str, torch.Tensor]:

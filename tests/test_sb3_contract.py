@@ -32,7 +32,7 @@ def test_state_carries_history_and_episode_start_clears_it(trained):
     for o in obs[:5]:
         _, state = trained.predict(o, state=state)
     with_history, _ = trained.predict(obs[5], state=state)
-    fresh, _ = trained.predict(obs[5][:1])
+    fresh, _ = trained.predict(obs[5][:1], episode_start=True)
     restarted, new_state = trained.predict(obs[5], state=state,
                                            episode_start=np.array([True, False]))
     assert np.allclose(restarted[0], fresh[0], atol=1e-6)
@@ -121,13 +121,13 @@ def test_continue_with_reset_num_timesteps_false(model, dataset, prefs):
 
 def test_any_context_can_replace_z_star(trained):
     obs = np.zeros((3, 2), np.float32)
-    base, _ = trained.predict(obs)
+    base, _ = trained.predict(obs, episode_start=True)
     z = np.ones(TINY.z_dim, np.float32)
     with trained.using_context(z):
-        other, _ = trained.predict(obs)
-    again, _ = trained.predict(obs, context=z)
+        other, _ = trained.predict(obs, episode_start=True)
+    again, _ = trained.predict(obs, episode_start=True, context=z)
     assert np.allclose(other, again) and not np.allclose(base, other)
-    assert np.allclose(trained.predict(obs)[0], base)
+    assert np.allclose(trained.predict(obs, episode_start=True)[0], base)
     assert np.allclose(trained.context, trained.z_star.detach().numpy())
 
 

@@ -1,0 +1,134 @@
+"""The plain ``action, _ = model.predict(obs)`` loop acts on the same history as the state path."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from oppo_sb import OPPOError
+from tests.conftest import TINY
+
+
+def _episodes(model, seed, episodes, mode):
+    """Actions and returns of ``episodes`` PointGoal episodes. ``mode``: "state" passes the
+    state back, "plain" discards it and calls ``model.reset()`` at each reset, "flag" discards
+    it and passes ``episode_start=True`` on each first step, "one-step" forgets the history at
+    every call (what a stateless predict did before it kept one)."""
+    env = gym.make("oppo_sb/PointGoal-v0")
+    actions, returns = [], []
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=seed if episode == 0 else None)
+        if mode == "plain":
+            model.reset()
+        state, total, first, done = None, 0.0, True, False
+        while not done:
+            if mode == "state":
+                action, state = model.predict(obs, state=state)
+            elif mode == "one-step":
+                model.reset()
+                action, _ = model.predict(obs)
+            else:
+                action, _ = model.predict(obs, episode_start=first if mode == "flag" else None)
+            first = False
+            obs, reward, terminated, truncated, _ = env.step(action)
+            actions.append(action)
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    return np.stack(actions), np.array(returns)
+
+
+@pytest.mark.parametrize("mode", ["plain", "flag"])
+def test_plain_loop_acts_as_the_state_path_across_resets(trained, mode):
+    state_actions, state_returns = _episodes(trained, 7, 3, "state")
+    plain_actions, plain_returns = _episodes(trained, 7, 3, mode)
+    np.testing.assert_array_equal(plain_actions, state_actions)
+    np.testing.assert_array_equal(plain_returns, state_returns)
+    one_step_actions, _ = _episodes(trained, 7, 1, "one-step")
+    assert not np.allclose(one_step_actions, state_actions[:len(one_step_actions)], atol=1e-3)
+
+
+def test_vec_env_plain_loop_with_dones_matches_evaluate_policy(trained):
+    venv = DummyVecEnv([lambda: Monitor(gym.make("oppo_sb/PointGoal-v0"))] * 2)
+    venv.seed(11)
+    expected, _ = evaluate_policy(trained, venv, n_eval_episodes=4, return_episode_rewards=True)
+    venv.seed(11)
+    obs, starts = venv.reset(), np.ones(2, bool)
+    trained.reset()
+    returns: list[float] = []
+    while len(returns) < 4:
+        action, _ = trained.predict(obs, episode_start=starts)
+        obs, _, starts, infos = venv.step(action)
+        returns += [info["episode"]["r"] for info in infos if "episode" in info]
+    assert np.allclose(sorted(returns[:4]), sorted(expected), atol=1e-4)
+
+
+def test_a_change_of_batch_size_starts_a_new_history(trained):
+    obs = np.full((2, 2), 0.3, np.float32)
+    for _ in range(3):
+        trained.predict(obs)
+    _, state = trained.predict(obs[:1])
+    assert state[3].tolist() == [1]
+    fresh, _ = trained.predict(obs, episode_start=True)
+    _, state = trained.predict(obs)
+    assert state[3].tolist() == [2, 2]
+    assert not np.allclose(trained.predict(obs)[0], fresh)
+
+
+def test_the_timestep_limit_starts_a_new_history(trained):
+    obs = np.zeros(2, np.float32)
+    trained.reset()
+    first, _ = trained.predict(obs)
+    for _ in range(TINY.max_timestep - 1):
+        _, state = trained.predict(obs)
+    assert state[3].tolist() == [TINY.max_timestep]
+    after, state = trained.predict(obs)
+    assert state[3].tolist() == [1]
+    np.testing.assert_array_equal(after, first)
+
+
+def test_explicit_state_loops_neither_see_nor_disturb_the_plain_history(trained):
+    rng = np.random.default_rng(3)
+    plain_obs = rng.uniform(-1, 1, (6, 2)).astype(np.float32)
+    loop_obs = rng.uniform(-1, 1, (2, 4, 2)).astype(np.float32)
+
+    def alone(obs):
+        state, out = None, []
+        for o in obs:
+            action, state = trained.predict(o, state=state, episode_start=state is None)
+            out.append(action)
+        return np.stack(out)
+
+    expected_plain = [trained.predict(o, episode_start=k == 0)[0] for k, o in enumerate(plain_obs)]
+    expected_loops = [alone(obs) for obs in loop_obs]
+
+    got_plain = [trained.predict(o, episode_start=k == 0)[0] for k, o in enumerate(plain_obs[:3])]
+    states, got_loops = [None, None], [[], []]
+    for t in range(4):  # two explicit loops at once, the first step of each a stateless call
+        for k in range(2):
+            action, states[k] = trained.predict(loop_obs[k, t], state=states[k],
+                                                episode_start=states[k] is None)
+            got_loops[k].append(action)
+    got_plain += [trained.predict(o)[0] for o in plain_obs[3:]]
+    np.testing.assert_array_equal(np.stack(got_plain), np.stack(expected_plain))
+    for k in range(2):
+        np.testing.assert_array_equal(np.stack(got_loops[k]), expected_loops[k])
+
+
+def test_a_state_loop_begun_with_state_none_keeps_the_plain_history(trained):
+    obs = np.random.default_rng(4).uniform(-1, 1, (5, 2)).astype(np.float32)
+    trained.reset()
+    expected = [trained.predict(o)[0] for o in obs]
+    trained.reset()
+    got = [trained.predict(o)[0] for o in obs[:3]]
+    _, state = trained.predict(obs[0])  # a hand-written state loop's first step ...
+    trained.predict(obs[1], state=state)  # ... whose state comes back: it was not ours
+    got += [trained.predict(o)[0] for o in obs[3:]]
+    np.testing.assert_array_equal(np.stack(got), np.stack(expected))
+
+
+def test_episode_start_of_the_wrong_length_is_rejected(trained):
+    with pytest.raises(OPPOError, match="episode_start has 3 entries for a batch of 2"):
+        trained.predict(np.zeros((2, 2), np.float32), episode_start=np.ones(3, bool))
