@@ -173,6 +173,8 @@ def train(
     config: Path = typer.Option(None, "--config", "-c", help="YAML file of OPPOConfig fields."),
     seed: int = typer.Option(0, help="Seed of the model, sampling and the scripted teacher."),
     device: str = typer.Option("auto", help="cpu, cuda or auto."),
+    precision: str = typer.Option("auto", help="auto (bf16 where the CPU has AMX or "
+                                  "AVX512-BF16, or the GPU bf16; else fp32), fp32 or bf16."),
     log_dir: Path = typer.Option(None, help="Write csv and tensorboard logs here."),
     eval_env: str = typer.Option(None, help="Gymnasium env id for evaluation (default: "
                                  "the dataset's env)."),
@@ -216,11 +218,12 @@ def train(
         if config is not None or any(v is not None for v in config_fields.values()):
             raise OPPOError("--resume continues with the model file's own config; drop "
                             "--config and the config options")
-        model = OPPO.load(resume, device=device)
+        model = OPPO.load(resume, device=device, precision=precision)
         remaining = max(total - model.num_timesteps, 0)
         console.print(f"Resuming {resume} at step {model.num_timesteps}; {remaining} to go.")
     else:
-        model = OPPO(data.observation_space, data.action_space, cfg, seed=seed, device=device)
+        model = OPPO(data.observation_space, data.action_space, cfg, seed=seed, device=device,
+                     precision=precision)
         remaining = total
     if log_dir is not None:
         model.set_logger(configure(str(log_dir), ["csv", "tensorboard"]))
@@ -234,6 +237,7 @@ def train(
     if checkpoint_freq > 0:
         callbacks.append(CheckpointCallback(checkpoint_freq, str(output.parent / "checkpoints"),
                                             name_prefix=output.stem))
+    console.print(f"Training on {model.device} in {model.precision}.")
     model.learn(data, prefs, remaining, callback=callbacks, progress_bar=True,
                 reset_num_timesteps=resume is None, log_interval=100 if log_dir else 0)
     path = model.save(output)

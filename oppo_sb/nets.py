@@ -167,7 +167,7 @@ class HindsightEncoder(nn.Module):
         h = self.body(e.drop(e.ln(x)), valid)
         weights = valid.unsqueeze(-1).to(h.dtype)
         pooled = (h * weights).sum(1) / weights.sum(1).clamp_min(1.0)
-        return self.head(pooled)
+        return self.head(pooled).float()
 
 
 class ContextPolicy(nn.Module):
@@ -201,4 +201,4 @@ class ContextPolicy(nn.Module):
             state_tokens = self.body(e.drop(e.ln(x)), valid, query=3 * T - 2)
         else:
             state_tokens = self.body(e.drop(e.ln(x)), valid).view(B, T, 3, -1)[:, :, 1]
-        return torch.tanh(self.head(state_tokens)) * self.action_scale + self.action_bias
+        return torch.tanh(self.head(state_tokens).float()) * self.action_scale + self.action_bias

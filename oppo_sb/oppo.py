@@ -31,6 +31,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from oppo_sb import __version__
 from oppo_sb.config import OPPOConfig
 from oppo_sb.data import Batch, TrajectoryDataset, as_trajectory_dataset
+from oppo_sb.device import autocast, resolve_device, resolve_precision
 from oppo_sb.errors import OPPOError
 from oppo_sb.history import ContextBuffer
 from oppo_sb.nets import ContextPolicy, HindsightEncoder
@@ -98,15 +99,20 @@ class OPPO:
     :param action_space: the action space when ``env`` is a space
     :param config: hyperparameters; keyword ``overrides`` replace single fields
     :param seed: seeds network initialisation, sampling and dropout (same seed, same weights)
-    :param device: ``"cpu"``, ``"cuda"`` or ``"auto"``
+    :param device: ``"cpu"``, ``"cuda"`` (``"cuda:N"``) or ``"auto"`` (CUDA where present)
+    :param precision: ``"auto"`` (bf16 where the device has bf16 arithmetic: AMX or
+        AVX512-BF16 on a CPU, compute capability >= 8.0 on a GPU; fp32 elsewhere), ``"fp32"``
+        or ``"bf16"`` (matrix products under bf16 autocast; weights, optimiser state and losses
+        stay fp32). Chosen per machine: a model file records what it was trained with, and
+        loads in whatever ``precision`` the new machine resolves
     :param verbose: 1 prints SB3 log tables to stdout
     :param tensorboard_log: folder for tensorboard logs, or None
     """
 
     def __init__(self, env: Any, action_space: gym.spaces.Space[Any] | None = None,
                  config: OPPOConfig | None = None, *, seed: int | None = None,
-                 device: str = "auto", verbose: int = 0, tensorboard_log: str | None = None,
-                 **overrides: Any) -> None:
+                 device: str = "auto", precision: str = "auto", verbose: int = 0,
+                 tensorboard_log: str | None = None, **overrides: Any) -> None:
         self.env: VecEnv | None = None
         if isinstance(env, gym.spaces.Space):
             if action_space is None:
@@ -129,8 +135,11 @@ class OPPO:
         self.config = (config or OPPOConfig()).replace(**overrides) if overrides \
             else (config or OPPOConfig())
         self.seed = int(np.random.default_rng().integers(2**31)) if seed is None else int(seed)
-        self.device = torch.device(
-            ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device)
+        self.device = resolve_device(device)
+        self.precision = resolve_precision(precision, self.device)
+        """The precision this model computes in here: ``"fp32"`` or ``"bf16"``."""
+        self.trained_precision: str | None = None
+        """The precision of the last ``learn`` (also when it ran on another machine)."""
         self.verbose = verbose
         self.tensorboard_log = tensorboard_log
         self.num_timesteps = 0
@@ -222,6 +231,7 @@ class OPPO:
             if self.env is None:
                 self._env_spec = data.env_spec
         self.reset()  # actions from before training are no history of this policy
+        self.trained_precision = self.precision
         train_prefs, val_prefs = prefs.train_val_split(self.config.pref_val_fraction, self.seed)
         if reset_num_timesteps:
             self.num_timesteps = 0
@@ -277,8 +287,8 @@ class OPPO:
     def train_step(self, data: TrajectoryDataset, prefs: PreferenceSet) -> dict[str, float]:
         """One iteration of Algorithm 1 on a sampled window batch and preference batch."""
         cfg = self.config
-        self.encoder.train()
-        self.policy.train()
+        _set_training(self.encoder, True)
+        _set_training(self.policy, True)
         lr = cfg.learning_rate * min(1.0, (self.num_timesteps + 1) / max(cfg.warmup_steps, 1))
         for group in self.optimizer.param_groups:
             group["lr"] = lr
@@ -289,8 +299,10 @@ class OPPO:
         y = torch.as_tensor(prefs["y"][rows], dtype=torch.float32, device=self.device)
 
         # Step 1: encoder and policy.
-        z, z_i, z_j = self._encode_together(window, seg_i, seg_j)
-        predicted = self.policy(window.states, window.actions, z, window.timesteps, window.mask)
+        with autocast(self.device, self.precision):
+            z, z_i, z_j = self._encode_together(window, seg_i, seg_j)
+            predicted = self.policy(window.states, window.actions, z, window.timesteps,
+                                    window.mask)
         loss_him = him_loss(predicted, window.actions, window.mask)
         z_pos, z_neg, weight = order_pairs(z_i, z_j, y)
         loss_pm = preference_loss(self.z_star.detach(), z_pos, z_neg, weight, cfg.margin)
@@ -346,6 +358,7 @@ class OPPO:
             z_pos, z_neg, weight = order_pairs(z_i, z_j, y)
             self.logger.record("eval/pref_accuracy_heldout",
                                _preference_accuracy(self.z_star.detach(), z_pos, z_neg, weight))
+        self.logger.record("train/precision", self.precision, exclude="tensorboard")
         self.logger.record("time/iterations_per_second", steps_per_second)
         self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
         self.logger.dump(self.num_timesteps)
@@ -364,10 +377,11 @@ class OPPO:
 
     @torch.no_grad()
     def _encode_batch(self, batch: TensorBatch, chunk: int = 256) -> torch.Tensor:
-        self.encoder.eval()
-        parts = [self.encoder(batch.states[k:k + chunk], batch.actions[k:k + chunk],
-                              batch.timesteps[k:k + chunk], batch.mask[k:k + chunk])
-                 for k in range(0, batch.states.shape[0], chunk)]
+        _set_training(self.encoder, False)
+        with autocast(self.device, self.precision):
+            parts = [self.encoder(batch.states[k:k + chunk], batch.actions[k:k + chunk],
+                                  batch.timesteps[k:k + chunk], batch.mask[k:k + chunk])
+                     for k in range(0, batch.states.shape[0], chunk)]
         return torch.cat(parts)
 
     def encode(self, segments: Batch) -> np.ndarray:
@@ -508,20 +522,21 @@ class OPPO:
         actions = self._act(obs, acts, steps, mask, context)
         return actions[0] if single else actions
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def _act(self, observations: np.ndarray, actions: np.ndarray, timesteps: np.ndarray,
              mask: np.ndarray, context: Any) -> np.ndarray:
         if not np.isfinite(observations).all():
             raise OPPOError("observation contains NaN or inf")
-        self.policy.eval()
+        _set_training(self.policy, False)
         batch = self._to_torch(Batch(observations, actions, timesteps, mask))
         if context is not None:
             z = self._check_context(context)
         else:
             z = self.z_star if self._context is None else self._context
         z = z.expand(batch.states.shape[0], -1)
-        predicted = self.policy(batch.states, batch.actions, z, batch.timesteps, batch.mask,
-                                last_only=True)
+        with autocast(self.device, self.precision):
+            predicted = self.policy(batch.states, batch.actions, z, batch.timesteps, batch.mask,
+                                    last_only=True)
         return predicted[:, -1].cpu().numpy()
 
     # ---------------------------------------------------------------------------- model files
@@ -541,6 +556,7 @@ class OPPO:
             "env_id": self.env_id,
             "ref_scores": list(self.ref_scores) if self.ref_scores else None,
             "rng_state": self._rng.bit_generator.state,
+            "trained_precision": self.trained_precision,
         }
         weights = {**{f"encoder.{k}": v for k, v in self.encoder.state_dict().items()},
                    **{f"policy.{k}": v for k, v in self.policy.state_dict().items()},
@@ -552,15 +568,16 @@ class OPPO:
 
     @classmethod
     def load(cls, path: str | Path, env: Any = None, device: str = "auto",
-             **kwargs: Any) -> OPPO:
-        """Read a model written by :meth:`save` (no pickle is involved)."""
+             precision: str = "auto", **kwargs: Any) -> OPPO:
+        """Read a model written by :meth:`save` (no pickle is involved). ``device`` and
+        ``precision`` are chosen for this machine, whatever the model was trained with."""
         data, weights, optimizer = read_model(path)
         try:
             config = OPPOConfig.from_dict(data["config"])
             obs_space = box_from_json(data["observation_space"])
             act_space = box_from_json(data["action_space"])
             model = cls(obs_space, act_space, config, seed=int(data["seed"]), device=device,
-                        **kwargs)
+                        precision=precision, **kwargs)
             model.encoder.load_state_dict(_strip("encoder.", weights))
             model.policy.load_state_dict(_strip("policy.", weights))
             model.z_star.data.copy_(weights["z_star"])
@@ -572,6 +589,9 @@ class OPPO:
             model.env_id = data["env_id"]
             model.ref_scores = tuple(data["ref_scores"]) if data["ref_scores"] else None
             model._rng.bit_generator.state = data["rng_state"]
+            model.trained_precision = data.get("trained_precision")
+            if model.trained_precision not in (None, "fp32", "bf16"):
+                raise ValueError(f"trained_precision {model.trained_precision!r}")
             model._torch_rng = optimizer["torch_rng"]
             _load_optimizer("encoder_policy", model.optimizer, optimizer)
             _load_optimizer("z_star", model.z_optimizer, optimizer)
@@ -593,6 +613,11 @@ def _preference_accuracy(z_star: torch.Tensor, z_pos: torch.Tensor, z_neg: torch
         return float("nan")
     nearer = (z_pos - z_star).norm(dim=-1) < (z_neg - z_star).norm(dim=-1)
     return float(nearer[decided].float().mean())
+
+
+def _set_training(module: torch.nn.Module, training: bool) -> None:
+    if module.training != training:  # Module.train walks every submodule: not per call
+        module.train(training)
 
 
 def _episode_starts(episode_start: Any, n_envs: int) -> np.ndarray:

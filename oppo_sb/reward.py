@@ -26,6 +26,7 @@ from oppo_sb.data import (
     minari_env_spec,
     minari_ref_scores,
 )
+from oppo_sb.device import resolve_device
 from oppo_sb.errors import OPPOError
 from oppo_sb.preferences import PreferenceSet, as_preference_set
 from oppo_sb.save_util import read_model, write_model
@@ -47,9 +48,7 @@ class RewardModel:
     def __init__(self, observation_dim: int, action_dim: int,
                  hidden: Sequence[int] = (256, 256, 256), seed: int = 0,
                  device: str = "auto") -> None:
-        if device == "auto":
-            device = "cuda" if torch.cuda.is_available() else "cpu"
-        self.device = torch.device(device)
+        self.device = resolve_device(device)
         self.observation_dim, self.action_dim = int(observation_dim), int(action_dim)
         self.hidden = tuple(int(h) for h in hidden)
         self.seed = seed

@@ -1,0 +1,79 @@
+"""Where the model runs and in which precision: the choices made per machine."""
+
+from __future__ import annotations
+
+import functools
+from contextlib import AbstractContextManager
+from pathlib import Path
+
+import torch
+
+from oppo_sb.errors import OPPOError
+
+PRECISIONS = ("auto", "fp32", "bf16")
+
+
+def resolve_device(name: str | torch.device) -> torch.device:
+    """``"auto"`` is CUDA where present, else the CPU; a device that is not here is one line."""
+    if isinstance(name, torch.device):
+        name = str(name)
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError):
+        raise OPPOError(f"unknown device {name!r}; use 'cpu', 'cuda', 'cuda:N' or 'auto'"
+                        ) from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise OPPOError(f"device {name!r}: this machine has no CUDA GPU that torch can "
+                            "use; use device='cpu' or 'auto'")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise OPPOError(f"device {name!r}: only {torch.cuda.device_count()} CUDA "
+                            "device(s) here")
+    elif device.type != "cpu":
+        raise OPPOError(f"device {name!r} is not supported; use 'cpu', 'cuda' or 'auto'")
+    return device
+
+
+@functools.cache
+def _cpu_flags() -> frozenset[str]:
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return frozenset()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            return frozenset(line.partition(":")[2].split())
+    return frozenset()
+
+
+def native_bf16(device: torch.device) -> bool:
+    """Whether ``device`` multiplies bf16 matrices in hardware: AMX or AVX512-BF16 on a CPU,
+    compute capability 8.0 or newer on a CUDA GPU. Elsewhere bf16 is emulated and slower
+    than fp32."""
+    if device.type == "cuda":
+        return torch.cuda.get_device_capability(device)[0] >= 8
+    return bool({"amx_bf16", "avx512_bf16"} & _cpu_flags())
+
+
+def resolve_precision(name: str, device: torch.device) -> str:
+    """``"auto"`` is bf16 where the device has it in hardware, else fp32."""
+    if name not in PRECISIONS:
+        raise OPPOError(f"precision must be one of {', '.join(PRECISIONS)}, got {name!r}")
+    if name == "auto":
+        return "bf16" if native_bf16(device) else "fp32"
+    if name == "bf16" and not native_bf16(device):
+        what = "this GPU (compute capability < 8.0)" if device.type == "cuda" else \
+            "this CPU (no AMX or AVX512-BF16)"
+        raise OPPOError(f"precision='bf16': {what} has no bf16 arithmetic; use "
+                        "precision='auto' (fp32 here)")
+    return name
+
+
+def autocast(device: torch.device, precision: str) -> AbstractContextManager[None]:
+    """bf16 autocast for ``precision == "bf16"`` (weights and optimiser state stay fp32)."""
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
+
+
+__all__ = ["PRECISIONS", "autocast", "native_bf16", "resolve_device", "resolve_precision"]
