@@ -1,21 +1,27 @@
-"""Training and acting speed at the paper's sizes, against a plain fp32 eager baseline.
+"""Training and acting speed at the paper's sizes, against a plain eager baseline.
 
-    python benchmarks/throughput.py            # about 3 minutes on 2 CPU cores
+    python benchmarks/throughput.py                 # about 4 minutes on 2 CPU cores
+    python benchmarks/throughput.py --device cuda   # the same on a GPU (benchmarks/gpu_check.sh)
+    python benchmarks/throughput.py --preset cpu    # the benchmarks' small model
 
-Everything runs in one process on the same machine (memory in child processes, so each
-peak RSS is its own). Shapes are Hopper's (11-D observations, 3-D actions), K = 20,
-batch 64 windows + 64 preference pairs of 20 steps, 3 layers, width 128 (OPPOConfig()).
+Everything runs in one process on the same machine, optimised and baseline in alternating
+rounds (median of the rounds), memory in child processes so each peak RSS is its own.
+Shapes are Hopper's (11-D observations, 3-D actions), K = 20, batch 64 windows + 64
+preference pairs of 20 steps; ``paper`` is OPPOConfig() (3 layers, width 128).
 
-The baseline is the same model with PyTorch's own dropout and a full policy forward at
-acting time; the optimised path is what oppo-sb runs: 16-bit-mask dropout and a policy whose
-last block computes only the newest state token when acting.
+The baseline is the same model as a new user of plain PyTorch would write it: ``F.dropout``,
+the for-loop AdamW, ``Module.train()`` / ``eval()`` on every call and a full policy forward
+when acting. The optimised path is what oppo-sb runs, in each precision this machine has
+(fp32 always; bf16 where the hardware has bf16 arithmetic) and in the one "auto" picks.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import platform
 import resource
+import statistics
 import subprocess
 import sys
 import time
@@ -31,25 +37,36 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from oppo_sb import OPPO, OPPOConfig, TrajectoryDataset, scripted_preferences
 from oppo_sb import nets as nets_module
+from oppo_sb import oppo as oppo_module
+from oppo_sb.device import native_bf16, resolve_device, resolve_precision
 
 OBS_DIM, ACT_DIM = 11, 3
+PRESETS = {"paper": {}, "cpu": {"embed_dim": 64, "n_layer": 2}}
 
 
 @contextmanager
 def baseline_mode(model: OPPO) -> Iterator[None]:
-    """PyTorch's F.dropout and a full policy forward when acting."""
+    """PyTorch's F.dropout, for-loop AdamW, train()/eval() per call, a full acting forward."""
     fast_dropout, policy_forward = nets_module.dropout, model.policy.forward
+    set_training, optimizer = oppo_module._set_training, model.optimizer
 
     def full_forward(*args: object, last_only: bool = False) -> torch.Tensor:
         return policy_forward(*args)[:, -1:]  # type: ignore[arg-type]
 
+    plain = torch.optim.AdamW(optimizer.param_groups[0]["params"],
+                              lr=optimizer.param_groups[0]["lr"],
+                              weight_decay=optimizer.param_groups[0]["weight_decay"])
     nets_module.dropout = lambda x, p, training: F.dropout(x, p, training)  # type: ignore
+    oppo_module._set_training = lambda module, training: module.train(training)
     model.policy.forward = full_forward  # type: ignore[method-assign]
+    model.optimizer = plain
     try:
         yield
     finally:
         nets_module.dropout = fast_dropout
+        oppo_module._set_training = set_training
         model.policy.forward = policy_forward  # type: ignore[method-assign]
+        model.optimizer = optimizer
 
 
 def synthetic_dataset(episodes: int, length: int, seed: int = 0) -> TrajectoryDataset:
@@ -61,36 +78,62 @@ def synthetic_dataset(episodes: int, length: int, seed: int = 0) -> TrajectoryDa
         action_space=gym.spaces.Box(-1, 1, (ACT_DIM,), np.float32))
 
 
-def new_model(config: OPPOConfig) -> OPPO:
+def new_model(config: OPPOConfig, device: str = "cpu", precision: str = "fp32") -> OPPO:
     return OPPO(gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32),
-                gym.spaces.Box(-1, 1, (ACT_DIM,), np.float32), config, seed=0, device="cpu")
+                gym.spaces.Box(-1, 1, (ACT_DIM,), np.float32), config, seed=0, device=device,
+                precision=precision)
 
 
-def matmul_peak(dtype: torch.dtype = torch.float32, n: int = 2048, reps: int = 10) -> float:
-    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+def synchronize(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def matmul_peak(device: torch.device, dtype: torch.dtype, n: int = 2048, reps: int = 10
+                ) -> float:
+    """FLOP/s of an n^3 matrix product (n = 2048 on a CPU, 8192 on a GPU)."""
+    a = torch.randn(n, n, dtype=dtype, device=device)
+    b = torch.randn(n, n, dtype=dtype, device=device)
     for _ in range(2):
         a @ b
+    synchronize(device)
     start = time.perf_counter()
     for _ in range(reps):
         a @ b
+    synchronize(device)
     return 2 * n**3 * reps / (time.perf_counter() - start)
 
 
-def seconds_per_call(fn: Callable[[], object], reps: int, warmup: int = 3) -> float:
+def seconds_per_call(fn: Callable[[], object], reps: int, device: torch.device,
+                     warmup: int = 3) -> float:
     for _ in range(warmup):
         fn()
+    synchronize(device)
     start = time.perf_counter()
     for _ in range(reps):
         fn()
+    synchronize(device)
     return (time.perf_counter() - start) / reps
 
 
-def cpu_has_fast_bf16() -> bool:
+def alternating(fast: Callable[[], float], base: Callable[[], float], rounds: int
+                ) -> tuple[float, float]:
+    """Medians of ``rounds`` alternating measurements (noise on a shared machine)."""
+    a, b = [], []
+    for _ in range(rounds):
+        a.append(fast())
+        b.append(base())
+    return statistics.median(a), statistics.median(b)
+
+
+def cpu_name() -> str:
     try:
-        flags = Path("/proc/cpuinfo").read_text()
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.partition(":")[2].strip()
     except OSError:
-        return False
-    return "amx_bf16" in flags or "avx512_bf16" in flags
+        pass
+    return platform.processor() or "unknown CPU"
 
 
 def acting_latency(model: OPPO, n_envs: int, reps: int) -> float:
@@ -104,14 +147,14 @@ def acting_latency(model: OPPO, n_envs: int, reps: int) -> float:
     def act() -> None:
         model.predict(obs, full_state)
 
-    return seconds_per_call(act, reps, warmup=10)
+    return seconds_per_call(act, reps, model.device, warmup=10)
 
 
-def child_memory(baseline: bool, steps: int) -> None:
+def child_memory(baseline: bool, steps: int, preset: str) -> None:
     """Peak RSS while training on a 1M-step dataset (run in a fresh process)."""
     dataset = synthetic_dataset(1000, 1000)
     prefs = scripted_preferences(dataset, 1000, 20, seed=0)
-    model = new_model(OPPOConfig())
+    model = new_model(OPPOConfig(**PRESETS[preset]))
     if baseline:
         with baseline_mode(model):
             model.learn(dataset, prefs, steps, log_interval=0)
@@ -121,8 +164,9 @@ def child_memory(baseline: bool, steps: int) -> None:
     print(json.dumps({"peak_rss_mib": peak_mib, "steps": dataset.num_steps}))
 
 
-def memory_in_child(baseline: bool, steps: int) -> dict[str, float]:
-    args = [sys.executable, __file__, "--child-memory", "--steps", str(steps)]
+def memory_in_child(baseline: bool, steps: int, preset: str) -> dict[str, float]:
+    args = [sys.executable, __file__, "--child-memory", "--steps", str(steps),
+            "--preset", preset]
     if baseline:
         args.append("--baseline")
     out = subprocess.run(args, check=True, capture_output=True, text=True).stdout
@@ -131,61 +175,89 @@ def memory_in_child(baseline: bool, steps: int) -> dict[str, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--train-steps", type=int, default=10)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="paper")
+    parser.add_argument("--train-steps", type=int, default=4, help="steps per timed round")
+    parser.add_argument("--rounds", type=int, default=5, help="alternating timed rounds")
     parser.add_argument("--memory-steps", type=int, default=5)
     parser.add_argument("--child-memory", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--baseline", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--steps", type=int, default=5, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child_memory:
-        child_memory(args.baseline, args.steps)
+        child_memory(args.baseline, args.steps, args.preset)
         return
 
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
-    peak = matmul_peak()
-    print(f"matmul peak (fp32, 2048^3): {peak / 1e9:.1f} GFLOP/s")
-    if cpu_has_fast_bf16():
-        print(f"bf16 matmul: {matmul_peak(torch.bfloat16) / 1e9:.1f} GFLOP/s")
+    device = resolve_device(args.device)
+    auto = resolve_precision("auto", device)
+    if device.type == "cuda":
+        where = f"{torch.cuda.get_device_name(device)} (CUDA {torch.version.cuda})"
     else:
-        bf16 = matmul_peak(torch.bfloat16, n=512, reps=2)
-        print(f"bf16 autocast: not used (no AMX / AVX512-BF16 on this CPU; bf16 matmul runs "
-              f"at {bf16 / 1e9:.1f} GFLOP/s here)")
+        where = (f"{cpu_name()}, {torch.get_num_threads()} threads, bf16 in hardware (AMX or "
+                 f"AVX512-BF16): {'yes' if native_bf16(device) else 'no'}")
+    print(f"torch {torch.__version__} on {where}; preset {args.preset}; auto picks {auto}")
+    precisions = ["fp32", "bf16"] if native_bf16(device) else ["fp32"]
+    size = 8192 if device.type == "cuda" else 2048
+    peaks = {p: matmul_peak(device, torch.float32 if p == "fp32" else torch.bfloat16, size)
+             for p in precisions}
+    for p, peak in peaks.items():
+        print(f"matmul peak ({p}, {size}^3): {peak / 1e9:.1f} GFLOP/s")
+    if not native_bf16(device) and device.type == "cpu":
+        slow = matmul_peak(device, torch.bfloat16, n=512, reps=2)
+        print(f"bf16 not used: emulated here, {slow / 1e9:.1f} GFLOP/s at 512^3")
 
-    config = OPPOConfig()
+    config = OPPOConfig(**PRESETS[args.preset])
     dataset = synthetic_dataset(100, 1000)
     prefs = scripted_preferences(dataset, 1000, config.context_len, seed=0)
-    model = new_model(config)
-    with FlopCounterMode(display=False) as counter:
-        model.train_step(dataset, prefs)
-    flops = counter.get_total_flops()
+    rows: list[tuple[str, float, float, str]] = []
+    flops = 0.0
+    models = {}
+    for precision in precisions:
+        model = models[precision] = new_model(config, str(device), precision)
+        if not flops:
+            with FlopCounterMode(display=False) as counter:
+                model.train_step(dataset, prefs)
+            flops = counter.get_total_flops()
 
-    def step() -> None:
-        model.train_step(dataset, prefs)
+        def round_fast(model: OPPO = model) -> float:
+            return seconds_per_call(lambda: model.train_step(dataset, prefs), args.train_steps,
+                                    device, warmup=1)
 
-    fast = seconds_per_call(step, args.train_steps)
-    with baseline_mode(model):
-        base = seconds_per_call(step, args.train_steps)
-    print(f"\ntraining step: {flops / 1e9:.1f} GFLOP (forward + backward, counted)")
-    rows = [("training it/s", 1 / fast, 1 / base, "higher")]
-    print(f"  fraction of matmul peak: oppo-sb {flops / fast / peak:.0%}, "
-          f"baseline {flops / base / peak:.0%}")
+        def round_base(model: OPPO = model) -> float:
+            with baseline_mode(model):
+                return seconds_per_call(lambda: model.train_step(dataset, prefs),
+                                        args.train_steps, device, warmup=1)
 
-    for n_envs, reps in ((1, 300), (16, 100)):
-        fast_act = acting_latency(model, n_envs, reps)
-        with baseline_mode(model):
-            base_act = acting_latency(model, n_envs, reps)
-        rows.append((f"predict ms (batch {n_envs})", fast_act * 1e3, base_act * 1e3, "lower"))
+        fast, base = alternating(round_fast, round_base, args.rounds)
+        tag = f"{precision}{' = auto' if precision == auto else ''}"
+        rows.append((f"training it/s ({tag})", 1 / fast, 1 / base, "higher"))
+        print(f"training {precision}: {flops / 1e9:.1f} GFLOP per step; fraction of the "
+              f"{precision} matmul peak: oppo-sb {flops / fast / peaks[precision]:.1%}, "
+              f"baseline {flops / base / peaks[precision]:.1%}")
 
-    fast_mem = memory_in_child(False, args.memory_steps)
-    base_mem = memory_in_child(True, args.memory_steps)
-    rows.append((f"peak RSS MiB ({fast_mem['steps'] / 1e6:.0f}M-step dataset)",
-                 fast_mem["peak_rss_mib"], base_mem["peak_rss_mib"], "lower"))
+    model = models[auto]
+    for n_envs, reps in ((1, 300), (16, 100), (64, 40)):
+        fast, base = alternating(lambda n=n_envs, r=reps: acting_latency(model, n, r),
+                                 lambda n=n_envs, r=reps: _baseline_act(model, n, r),
+                                 max(args.rounds // 2, 1))
+        rows.append((f"predict ms, batch {n_envs} ({auto})", fast * 1e3, base * 1e3, "lower"))
 
-    print(f"\n{'figure':<36}{'oppo-sb':>10}{'baseline':>10}{'ratio':>8}")
+    if device.type == "cpu":
+        fast_mem = memory_in_child(False, args.memory_steps, args.preset)
+        base_mem = memory_in_child(True, args.memory_steps, args.preset)
+        rows.append((f"peak RSS MiB ({fast_mem['steps'] / 1e6:.0f}M-step dataset, fp32)",
+                     fast_mem["peak_rss_mib"], base_mem["peak_rss_mib"], "lower"))
+
+    print(f"\n{'figure':<44}{'oppo-sb':>10}{'baseline':>10}{'ratio':>8}")
     for name, ours, theirs, better in rows:
         ratio = ours / theirs if better == "higher" else theirs / ours
-        print(f"{name:<36}{ours:>10.2f}{theirs:>10.2f}{ratio:>7.2f}x")
+        print(f"{name:<44}{ours:>10.2f}{theirs:>10.2f}{ratio:>7.2f}x")
     print("(ratio > 1 means oppo-sb is better)")
+
+
+def _baseline_act(model: OPPO, n_envs: int, reps: int) -> float:
+    with baseline_mode(model):
+        return acting_latency(model, n_envs, reps)
 
 
 if __name__ == "__main__":

@@ -14,17 +14,18 @@ from oppo_sb.config import OPPOConfig
 
 
 def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
-    """Inverted dropout drawing 16 random bits per element (``F.dropout`` draws a float per
-    element and costs about a fifth of a CPU training step). Drop rate p, to within 2^-16."""
+    """Inverted dropout drawing 15 random bits per element (``F.dropout`` draws a float per
+    element and costs about a fifth of a CPU training step). Drop rate p, to within 2^-15."""
     if not training or p == 0.0:
         return x
-    threshold = round(p * 65536) - 32768
+    threshold = round(p * 32768)
     n = x.numel()
-    # random_() fills int64 with values in [0, 2^63): the low three 16-bit lanes are uniform.
-    bits = torch.empty((n + 2) // 3, dtype=torch.int64, device=x.device).random_()
-    lanes = bits.view(torch.int16).view(-1, 4)[:, :3].reshape(-1)[:n]
-    keep = lanes.view(x.shape) >= threshold
-    return x * keep.to(x.dtype).mul_(65536 / (32768 - threshold))
+    # random_() fills int64 with values in [0, 2^63): the low 15 bits of each of its four
+    # 16-bit lanes are uniform.
+    bits = torch.empty((n + 3) // 4, dtype=torch.int64, device=x.device).random_()
+    lanes = bits.view(torch.int16)[:n].view(x.shape) & 0x7FFF
+    keep = lanes >= threshold
+    return x * keep.to(x.dtype).mul_(32768 / (32768 - threshold))
 
 
 class Dropout(nn.Module):

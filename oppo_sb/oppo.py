@@ -172,11 +172,12 @@ class OPPO:
             self.z_star = torch.nn.Parameter((z0 / z0.norm()).to(self.device))
             self._torch_rng = torch.get_rng_state()
         self._rng = np.random.default_rng(self.seed)
+        # The fused AdamW updates every tensor in one kernel instead of ~10 ops per tensor.
         self.optimizer = torch.optim.AdamW(
             [*self.encoder.parameters(), *self.policy.parameters()], lr=cfg.learning_rate,
-            weight_decay=cfg.weight_decay)
+            weight_decay=cfg.weight_decay, fused=True)
         self.z_optimizer = torch.optim.AdamW([self.z_star], lr=cfg.z_star_lr,
-                                             weight_decay=cfg.z_star_weight_decay)
+                                             weight_decay=cfg.z_star_weight_decay, fused=True)
 
     # ------------------------------------------------------------------ SB3 model interface
     def get_env(self) -> VecEnv | None:

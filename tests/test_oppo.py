@@ -129,3 +129,29 @@ def test_unbounded_action_space_is_rejected():
     import gymnasium as gym
     with pytest.raises(OPPOError, match="bounded action space"):
         OPPO(gym.spaces.Box(-1, 1, (3,)), gym.spaces.Box(-np.inf, np.inf, (2,)))
+
+
+def _losses(env, dataset, prefs, steps, **options):
+    m = OPPO(env, config=TINY.replace(dropout=0.0, learning_rate=1e-3), seed=0, device="cpu",
+             **options.pop("model", {}))
+    if options.pop("plain_adamw", False):
+        m.optimizer = torch.optim.AdamW(m.optimizer.param_groups[0]["params"], lr=1e-3,
+                                        weight_decay=TINY.weight_decay)
+    return np.array([[m.train_step(dataset, prefs)[k] for k in ("him_loss", "pm_loss")]
+                     for _ in range(steps)])
+
+
+def test_the_optimised_step_computes_what_the_plain_eager_step_does(env, dataset, prefs):
+    # Same seed, same batches: the fused AdamW against PyTorch's for-loop AdamW.
+    fused = _losses(env, dataset, prefs, 30)
+    plain = _losses(env, dataset, prefs, 30, plain_adamw=True)
+    np.testing.assert_allclose(fused, plain, rtol=1e-4, atol=1e-6)
+
+
+def test_bf16_losses_stay_within_two_percent_of_fp32(env, dataset, prefs, monkeypatch):
+    import oppo_sb.device
+    monkeypatch.setattr(oppo_sb.device, "_cpu_flags", lambda: frozenset({"amx_bf16"}))
+    fp32 = _losses(env, dataset, prefs, 5, model={"precision": "fp32"})
+    bf16 = _losses(env, dataset, prefs, 5, model={"precision": "bf16"})
+    assert not np.array_equal(fp32, bf16)
+    np.testing.assert_allclose(bf16, fp32, rtol=0.02, atol=1e-3)
