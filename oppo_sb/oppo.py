@@ -322,12 +322,16 @@ class OPPO:
         self.z_optimizer.step()
 
         with torch.no_grad():
-            accuracy = _preference_accuracy(self.z_star, z_pos, z_neg, weight)
-        return {"him_loss": loss_him.item(), "pm_loss": loss_pm.item(),
-                "norm_loss": loss_norm.item(), "z_star_loss": loss_z.item(),
-                "loss": loss.item(), "grad_norm": float(grad_norm), "learning_rate": lr,
-                "z_star_learning_rate": self.z_optimizer.param_groups[0]["lr"],
-                "pref_accuracy": accuracy}
+            decided = weight > 0
+            nearer = (z_pos - self.z_star).norm(dim=-1) < (z_neg - self.z_star).norm(dim=-1)
+            accuracy = (nearer & decided).sum() / decided.sum()  # NaN when all pairs tie
+            # One device-to-host copy for every figure (one sync per step on a GPU).
+            values = torch.stack([loss_him, loss_pm, loss_norm, loss_z, loss, grad_norm,
+                                  accuracy]).float().tolist()
+        metrics = dict(zip(("him_loss", "pm_loss", "norm_loss", "z_star_loss", "loss",
+                            "grad_norm", "pref_accuracy"), values, strict=True))
+        return {**metrics, "learning_rate": lr,
+                "z_star_learning_rate": self.z_optimizer.param_groups[0]["lr"]}
 
     def _encode_together(self, window: TensorBatch, seg_i: TensorBatch, seg_j: TensorBatch
                          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
