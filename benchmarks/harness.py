@@ -222,7 +222,7 @@ def _score_row(spec: dict[str, Any], method: str, returns: list[float], wall: fl
 
 
 def job_oppo(spec: dict[str, Any]) -> list[dict[str, Any]]:
-    from oppo_sb import OPPO, OPPOConfig
+    from oppo_sb import OPPOConfig
     from oppo_sb.analysis import context_use, plot_z_space, z_space
     from oppo_sb.data import as_trajectory_dataset
     from oppo_sb.envs.evaluation import evaluate_episodes, evaluate_returns
@@ -230,17 +230,15 @@ def job_oppo(spec: dict[str, Any]) -> list[dict[str, Any]]:
     data = as_trajectory_dataset(f"minari:{spec['dataset']}")
     prefs = preferences_for(spec, data)
     config = OPPOConfig.from_dict(oppo_config(spec))
-    started = time.perf_counter()
-    model = OPPO(data.observation_space, data.action_space, config, seed=spec["seed"],
-                 device="cpu")
-    model.learn(data, prefs, spec["steps"], log_interval=0)
-    wall = time.perf_counter() - started
-    model.save(model_path(spec))
     env_id = data.env_spec.id
+    model, progress = train_resumably(spec, data, prefs, config, env_id)
+    wall = progress["wall_s"]
     returns, successes = evaluate_episodes(model, env_id, EVAL_EPISODES, EVAL_SEED,
                                            n_envs=EVAL_EPISODES)
     extra: dict[str, Any] = {"config": config.to_dict(),
                              "context_use": dataclasses.asdict(context_use(model, data))}
+    if progress.get("best") is not None:
+        extra["best_eval"] = progress["best"]
     if successes is not None:
         extra["success_rate"] = float(successes.mean())
     rows = [_score_row(spec, spec["method"], returns.tolist(), wall, data.ref_scores, **extra)]
@@ -268,6 +266,58 @@ def job_oppo(spec: dict[str, Any]) -> list[dict[str, Any]]:
                          "mean_window_return": float(space.returns.mean()),
                          "figure": picture})
     return rows
+
+
+def train_resumably(spec: dict[str, Any], data: Any, prefs: Any, config: Any,
+                    env_id: str | None = None) -> tuple[Any, dict[str, Any]]:
+    """Train an OPPO run in chunks of ``checkpoint_every`` steps, saving a checkpoint after
+    each, so a run longer than one sitting finishes over several: a rerun resumes from the
+    checkpoint, bit-exact (``learn(reset_num_timesteps=False)`` restores every RNG). With
+    ``track_best`` each checkpoint is also evaluated and the best score kept (the public
+    code reports that best-so-far figure; it is optimistic: the best of many noisy
+    evaluations). Returns the final model and {"wall_s", "step", "best"}."""
+    from oppo_sb import OPPO
+    from oppo_sb.datasets import normalized_score
+    from oppo_sb.envs.evaluation import evaluate_returns
+
+    final = model_path(spec)
+    checkpoint = final.with_name(final.stem + ".ckpt.zip")
+    progress_file = final.with_name(final.stem + ".progress.json")
+    progress: dict[str, Any] = {"wall_s": 0.0, "step": 0, "best": None}
+    if progress_file.exists():
+        progress = json.loads(progress_file.read_text())
+    for source in (final, checkpoint):
+        if source.exists():
+            model = OPPO.load(source, device="cpu")
+            if model.config != config:
+                raise SystemExit(f"{source} was trained with another config; delete it (and "
+                                 f"{progress_file.name}) to start this run again")
+            break
+    else:
+        model = OPPO(data.observation_space, data.action_space, config, seed=spec["seed"],
+                     device="cpu")
+    every = spec.get("checkpoint_every") or spec["steps"]
+    while model.num_timesteps < spec["steps"]:
+        started = time.perf_counter()
+        model.learn(data, prefs, min(every, spec["steps"] - model.num_timesteps),
+                    log_interval=0, reset_num_timesteps=False)
+        progress["wall_s"] = round(progress["wall_s"] + time.perf_counter() - started, 1)
+        progress["step"] = model.num_timesteps
+        if spec.get("track_best") and env_id is not None:
+            returns = evaluate_returns(model, env_id, EVAL_EPISODES, EVAL_SEED,
+                                       n_envs=EVAL_EPISODES)
+            score = float(returns.mean())
+            best = progress["best"]
+            if best is None or score > best["score"]:
+                progress["best"] = {"step": model.num_timesteps, "score": score,
+                                    "normalized": normalized_score(score, data.ref_scores)}
+        done = model.num_timesteps >= spec["steps"]
+        model.save(final if done else checkpoint)
+        tmp = progress_file.with_name(progress_file.name + ".tmp")
+        tmp.write_text(json.dumps(progress))
+        os.replace(tmp, progress_file)
+    checkpoint.unlink(missing_ok=True)
+    return model, progress
 
 
 def job_d3rlpy(spec: dict[str, Any]) -> list[dict[str, Any]]:
@@ -351,6 +401,7 @@ def command_run(args: argparse.Namespace) -> None:
                 "labels": labels, "variant": variant, "preset": args.preset,
                 "segment_len": args.segment_len, "data": stamps[dataset], "threads": args.threads,
                 "figures": str(figures_for(RESULTS)),
+                "checkpoint_every": args.checkpoint_every, "track_best": args.track_best,
                 "machine": machine(), "date": datetime.date.today().isoformat(),
                 "command": invocation()}
         if run_key(spec) in done:
@@ -437,6 +488,10 @@ def main() -> None:
     run.add_argument("--preset", choices=tuple(PRESETS), default="cpu")
     run.add_argument("--jobs", type=int, default=1, help="runs at a time")
     run.add_argument("--threads", type=int, default=1, help="torch threads per run")
+    run.add_argument("--checkpoint-every", type=int, default=1000,
+                     help="OPPO runs save a checkpoint this often; a rerun resumes from it")
+    run.add_argument("--track-best", action="store_true",
+                     help="also evaluate each OPPO checkpoint and report the best (optimistic)")
     job = sub.add_parser("job")
     job.add_argument("spec")
     table = sub.add_parser("table", help="rewrite benchmarks/RESULTS.md")

@@ -194,3 +194,57 @@ def test_context_use_backfill_adds_the_field_from_saved_models(tmp_path, monkeyp
     assert [r["seed"] for r in rows] == [0, 1, 0, 2]
     assert set(rows[0]["context_use"]) == {"own", "shuffled", "deployed", "action_variance"}
     assert rows[1] == done and rows[2] == other and rows[3] == missing
+
+
+def _spec(**changes):
+    return {"method": "oppo", "dataset": "pointgoal-mixed", "seed": 0, "steps": 30,
+            "labels": 60, "variant": "", "preset": "cpu", "segment_len": 5,
+            "checkpoint_every": 10, **changes}
+
+
+def test_an_interrupted_oppo_run_resumes_bit_exact_from_its_checkpoint(
+        tmp_path, monkeypatch, dataset, prefs):
+    import torch
+
+    from oppo_sb import OPPO
+    from tests.conftest import TINY
+
+    monkeypatch.setattr(harness, "RUNS", tmp_path / "runs")
+    whole, _ = harness.train_resumably(_spec(checkpoint_every=0), dataset, prefs, TINY)
+    monkeypatch.setattr(harness, "RUNS", tmp_path / "runs2")
+    learn, calls = OPPO.learn, []
+
+    def interrupted(self, *args, **kwargs):
+        calls.append(self.num_timesteps)
+        if len(calls) == 3:
+            raise KeyboardInterrupt  # the session ends in the third chunk
+        return learn(self, *args, **kwargs)
+
+    monkeypatch.setattr(OPPO, "learn", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        harness.train_resumably(_spec(), dataset, prefs, TINY)
+    final = harness.model_path(_spec())
+    checkpoint = final.with_name(final.stem + ".ckpt.zip")
+    assert not final.exists() and OPPO.load(checkpoint).num_timesteps == 20
+    monkeypatch.setattr(OPPO, "learn", learn)
+    resumed, progress = harness.train_resumably(_spec(), dataset, prefs, TINY)
+    assert calls == [0, 10, 20] and progress["step"] == 30 and not checkpoint.exists()
+    for (name, a), b in zip(whole.policy.state_dict().items(),
+                            resumed.policy.state_dict().values(), strict=True):
+        assert torch.equal(a, b), name
+    assert torch.equal(whole.z_star, resumed.z_star)
+    again, _ = harness.train_resumably(_spec(), dataset, prefs, TINY)  # finished: no training
+    assert again.num_timesteps == 30
+
+
+def test_track_best_keeps_the_best_checkpoint_evaluation(tmp_path, monkeypatch, dataset,
+                                                        prefs):
+    from tests.conftest import TINY
+
+    monkeypatch.setattr(harness, "RUNS", tmp_path / "runs")
+    scores = iter([-30.0, -10.0, -20.0])
+    monkeypatch.setattr("oppo_sb.envs.evaluation.evaluate_returns",
+                        lambda *a, **k: __import__("numpy").array([next(scores)]))
+    _, progress = harness.train_resumably(_spec(track_best=True), dataset, prefs, TINY,
+                                          "oppo_sb/PointGoal-v0")
+    assert progress["best"]["step"] == 20 and progress["best"]["score"] == -10.0
