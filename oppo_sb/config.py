@@ -55,7 +55,18 @@ class OPPOConfig:
     warmup_steps: int = 10_000
     """Linear learning-rate warm-up of encoder and policy, in gradient steps."""
     grad_clip: float = 0.25
-    """Gradient-norm clip of encoder and policy."""
+    """Gradient-norm clip, applied to the encoder and to the policy each on its own (as the
+    public code does), or to both together with ``clip_per_network=False``."""
+    clip_per_network: bool = True
+    """Clip each network's gradient norm separately, so a large preference gradient in the
+    encoder never shrinks the policy's step. Together with ``init="gpt2"`` and alpha 0.05 it
+    raised how much the policy reads z (1 - own/shuffled action error) from 0.15 to 0.46 in a
+    one-seed probe on hopper-medium-replay (8000 steps, ``cpu`` preset); which of the three
+    matters was not separated."""
+    init: str = "gpt2"
+    """Weight initialisation: ``gpt2`` (normal, std 0.02, zero biases, as the public code's
+    GPT-2 / BERT networks; z's share of its context token starts level with the timestep
+    embedding's) or ``torch`` (PyTorch's defaults)."""
     z_star_lr: float = 1e-3
     """AdamW learning rate of z*."""
     z_star_weight_decay: float = 1e-4
@@ -88,6 +99,12 @@ class OPPOConfig:
             raise OPPOError("config field pref_val_fraction must be in [0, 1)")
         if self.warmup_steps < 0:
             raise OPPOError("config field warmup_steps must be >= 0")
+        if self.init not in ("gpt2", "torch"):
+            raise OPPOError(f"config field init must be 'gpt2' or 'torch', not {self.init!r}")
+        if not isinstance(self.clip_per_network, bool) or not isinstance(
+                self.normalize_states, bool):
+            raise OPPOError("config fields clip_per_network and normalize_states must be "
+                            "true or false")
         if self.activation not in ("relu", "gelu"):
             raise OPPOError(f"config field activation must be 'relu' or 'gelu', not "
                             f"{self.activation!r}")

@@ -148,6 +148,21 @@ def _interleave(*tokens: torch.Tensor) -> torch.Tensor:
     return torch.stack(tokens, dim=2).reshape(B, len(tokens) * T, D)
 
 
+def init_weights(module: nn.Module, scheme: str) -> None:
+    """``gpt2``: every Linear and Embedding weight normal(0, 0.02), biases zero, LayerNorms
+    at (1, 0); ``torch`` keeps PyTorch's defaults."""
+    if scheme != "gpt2":
+        return
+    for m in module.modules():
+        if isinstance(m, nn.Linear | nn.Embedding):
+            nn.init.normal_(m.weight, 0.0, 0.02)
+        if isinstance(m, nn.Linear) and m.bias is not None:
+            nn.init.zeros_(m.bias)
+        elif isinstance(m, nn.LayerNorm):
+            nn.init.ones_(m.weight)
+            nn.init.zeros_(m.bias)
+
+
 class HindsightEncoder(nn.Module):
     """I_theta: bidirectional transformer over (s_1, a_1, s_2, a_2, ...) -> z of size Z."""
 
@@ -157,6 +172,7 @@ class HindsightEncoder(nn.Module):
         self.body = Transformer(cfg.embed_dim, cfg.n_layer, cfg.encoder_heads, cfg.ffn_mult,
                                 cfg.dropout, cfg.activation, causal=False)
         self.head = nn.Linear(cfg.embed_dim, cfg.z_dim)
+        init_weights(self, cfg.init)
 
     def forward(self, states: torch.Tensor, actions: torch.Tensor, timesteps: torch.Tensor,
                 mask: torch.Tensor) -> torch.Tensor:
@@ -186,6 +202,7 @@ class ContextPolicy(nn.Module):
         self.action_bias: torch.Tensor
         self.register_buffer("action_scale", (action_high - action_low) / 2)
         self.register_buffer("action_bias", (action_high + action_low) / 2)
+        init_weights(self, cfg.init)
 
     def forward(self, states: torch.Tensor, actions: torch.Tensor, z: torch.Tensor,
                 timesteps: torch.Tensor, mask: torch.Tensor,

@@ -311,8 +311,17 @@ class OPPO:
         loss = loss_him + cfg.alpha * loss_pm + cfg.beta * loss_norm
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(
-            [*self.encoder.parameters(), *self.policy.parameters()], cfg.grad_clip)
+        if cfg.clip_per_network:
+            encoder_norm = torch.nn.utils.clip_grad_norm_(self.encoder.parameters(),
+                                                          cfg.grad_clip)
+            policy_norm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(),
+                                                         cfg.grad_clip)
+        else:  # one norm over both; logged per network before clipping all the same
+            encoder_norm, policy_norm = (torch.linalg.vector_norm(torch.stack(
+                [torch.linalg.vector_norm(p.grad) for p in net.parameters()
+                 if p.grad is not None])) for net in (self.encoder, self.policy))
+            torch.nn.utils.clip_grad_norm_(
+                [*self.encoder.parameters(), *self.policy.parameters()], cfg.grad_clip)
         self.optimizer.step()
 
         # Step 2: z*, on the same embeddings with the encoder held fixed.
@@ -326,10 +335,11 @@ class OPPO:
             nearer = (z_pos - self.z_star).norm(dim=-1) < (z_neg - self.z_star).norm(dim=-1)
             accuracy = (nearer & decided).sum() / decided.sum()  # NaN when all pairs tie
             # One device-to-host copy for every figure (one sync per step on a GPU).
-            values = torch.stack([loss_him, loss_pm, loss_norm, loss_z, loss, grad_norm,
-                                  accuracy]).float().tolist()
+            values = torch.stack([loss_him, loss_pm, loss_norm, loss_z, loss, encoder_norm,
+                                  policy_norm, accuracy]).float().tolist()
         metrics = dict(zip(("him_loss", "pm_loss", "norm_loss", "z_star_loss", "loss",
-                            "grad_norm", "pref_accuracy"), values, strict=True))
+                            "encoder_grad_norm", "policy_grad_norm", "pref_accuracy"), values,
+                           strict=True))
         return {**metrics, "learning_rate": lr,
                 "z_star_learning_rate": self.z_optimizer.param_groups[0]["lr"]}
 

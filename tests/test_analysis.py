@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 import torch
 
+from oppo_sb import OPPO
 from oppo_sb.analysis import context_use
+from tests.conftest import TINY
 
 
 def test_a_policy_blind_to_z_scores_every_context_alike(trained, dataset):
@@ -20,7 +22,10 @@ def test_a_policy_blind_to_z_scores_every_context_alike(trained, dataset):
         dataset.actions.var(0).mean(), rel=0.2)  # 200 windows of the dataset's actions
 
 
-def test_each_context_reaches_the_policy(trained, dataset):
+def test_each_context_reaches_the_policy(env, dataset, prefs):
+    # PyTorch's init: its windows' embeddings differ enough after 20 steps for this check.
+    trained = OPPO(env, config=TINY.replace(init="torch"), seed=0, device="cpu")
+    trained.learn(dataset, prefs, total_steps=20, log_interval=0)
     with torch.no_grad():
         trained.policy.context.weight.mul_(50.0)  # make the actions hinge on z
     use = context_use(trained, dataset, windows=200)

@@ -46,5 +46,8 @@ def test_benchmark_configs_are_the_appendix_values():
     files = sorted(Path(__file__).parent.parent.glob("benchmarks/configs/*.yaml"))
     assert len(files) == 6
     for path in files:
-        # The benchmarks run the paper's configuration; the library differs only in alpha.
-        assert OPPOConfig.from_dict(yaml.safe_load(path.read_text())) == OPPOConfig(alpha=0.5)
+        # The benchmarks run the paper's configuration; the library differs only in alpha,
+        # and the appendix gives HalfCheetah a z of 8.
+        z_dim = 8 if path.name.startswith("halfcheetah") else 16
+        assert OPPOConfig.from_dict(yaml.safe_load(path.read_text())) \
+            == OPPOConfig(alpha=0.5, z_dim=z_dim)

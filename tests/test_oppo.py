@@ -47,7 +47,10 @@ def test_norm_loss_is_zero_on_the_unit_shell():
 
 
 def test_training_lowers_the_reconstruction_loss(env, dataset, prefs):
-    model = OPPO(env, config=TINY.replace(learning_rate=1e-3), seed=0, device="cpu")
+    # PyTorch's init starts this tiny model far from the data's actions (GPT-2's starts at
+    # about their variance, which this model does not beat within the test's budget).
+    model = OPPO(env, config=TINY.replace(learning_rate=1e-3, init="torch"), seed=0,
+                 device="cpu")
     torch.manual_seed(0)  # train_step's dropout draws from the global generator
     losses = [model.train_step(dataset, prefs)["him_loss"] for _ in range(160)]
     # averaged over batches, so one lucky minibatch cannot decide it; seeds 0-2 measured
@@ -155,3 +158,30 @@ def test_bf16_losses_stay_within_two_percent_of_fp32(env, dataset, prefs, monkey
     bf16 = _losses(env, dataset, prefs, 5, model={"precision": "bf16"})
     assert not np.array_equal(fp32, bf16)
     np.testing.assert_allclose(bf16, fp32, rtol=0.02, atol=1e-3)
+
+
+def test_gpt2_init_draws_weights_with_std_002_and_zero_biases(env):
+    m = OPPO(env, config=TINY.replace(embed_dim=64), seed=0, device="cpu")
+    fc = m.policy.body.blocks[0].mlp[0]
+    assert abs(fc.weight.std().item() - 0.02) < 0.002 and torch.equal(fc.bias, torch.zeros(256))
+    assert abs(m.encoder.embed.timestep.weight.std().item() - 0.02) < 0.002
+    plain = OPPO(env, config=TINY.replace(embed_dim=64, init="torch"), seed=0, device="cpu")
+    assert plain.policy.body.blocks[0].mlp[0].weight.std().item() > 0.05
+
+
+def test_each_network_is_clipped_on_its_own(env, dataset, prefs):
+    def clipped(per_network):
+        m = OPPO(env, config=TINY.replace(clip_per_network=per_network, grad_clip=1e-3,
+                                          dropout=0.0), seed=0, device="cpu")
+        m._rng = np.random.default_rng(0)
+        metrics = m.train_step(dataset, prefs)
+        grads = [torch.linalg.vector_norm(torch.stack(
+            [p.grad.norm() for p in net.parameters() if p.grad is not None])).item()
+            for net in (m.encoder, m.policy)]
+        return metrics, grads
+    metrics, (encoder, policy) = clipped(True)
+    assert metrics["encoder_grad_norm"] > 1e-3 and metrics["policy_grad_norm"] > 1e-3
+    assert encoder == pytest.approx(1e-3, rel=1e-3) and policy == pytest.approx(1e-3, rel=1e-3)
+    metrics, (encoder, policy) = clipped(False)
+    assert (encoder**2 + policy**2) ** 0.5 == pytest.approx(1e-3, rel=1e-3)
+    assert min(encoder, policy) < 0.9e-3

@@ -8,7 +8,7 @@ embed_dim: 128
 encoder_heads: 2
 policy_heads: 1
 dropout: 0.1
-z_dim: 16
+z_dim: 8  # the appendix gives 8 for HalfCheetah (rows before 2026-12-16 ran 16)
 alpha: 0.5
 beta: 0.1
 margin: 1.0
