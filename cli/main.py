@@ -308,13 +308,16 @@ def label(
     mistake_rate: float = typer.Option(0.0, help="Probability of flipping a label."),
     gamma: float = typer.Option(1.0, help="Discount of rewards inside a segment."),
     seed: int = typer.Option(0, help="Seed of the pair sampling and the mistakes."),
+    horizon: int = typer.Option(None, help="Score a segment by the return of this many steps "
+                                "from its start, cut at the episode's end (default: the "
+                                "segment length; the public OPPO code uses 200)."),
 ) -> None:
     """Label segment pairs with a scripted teacher (true returns) as an oppo-prefs set."""
     from oppo_sb.preferences import scripted_preferences
 
     data = _dataset(dataset)
     prefs = scripted_preferences(data, queries, segment_len, tie_threshold, mistake_rate,
-                                 gamma, seed)
+                                 gamma, seed, horizon=horizon)
     path = prefs.save(output)
     y = prefs["y"]
     console.print(f"Wrote {len(prefs)} scripted pairs to {path} (j preferred {np.mean(y == 1):.0%}"

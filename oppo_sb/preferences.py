@@ -314,14 +314,21 @@ def _read_parquet(data: bytes) -> dict[str, np.ndarray]:
 def scripted_preferences(dataset: TrajectoryDataset, num_queries: int = 500,
                          segment_len: int = 20, tie_threshold: float = 0.0,
                          mistake_rate: float = 0.0, gamma: float = 1.0,
-                         seed: int = 0) -> PreferenceSet:
+                         seed: int = 0, horizon: int | None = None) -> PreferenceSet:
     """Label ``num_queries`` random segment pairs by their true (discounted) return.
 
     :param segment_len: steps per segment; episodes shorter than this are never sampled
     :param tie_threshold: returns closer than this (absolute) are a tie, y = 0.5
     :param mistake_rate: probability of flipping a non-tie label (BPref's mistake teacher)
     :param gamma: discount of rewards within a segment (1 = plain sum)
+    :param horizon: score a segment by the return of this many steps from its start,
+        truncated at the episode's end (the public OPPO code's teacher uses 200 for 20-step
+        windows, which rewards staying alive); default ``segment_len``, the segment's own
+        return
     """
+    horizon = segment_len if horizon is None else horizon
+    if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or horizon < 1:
+        raise OPPOError(f"horizon must be a positive number of steps, got {horizon!r}")
     if dataset.rewards is None:
         raise OPPOError("the scripted teacher needs a dataset with rewards")
     if num_queries < 1:
@@ -337,20 +344,35 @@ def scripted_preferences(dataset: TrajectoryDataset, num_queries: int = 500,
     weights = starts_per_episode[eligible] / starts_per_episode[eligible].sum()
     pos = rng.choice(eligible, size=(2, num_queries), p=weights)
     starts = (rng.random((2, num_queries)) * starts_per_episode[pos]).astype(np.int64)
-    discount = gamma ** np.arange(segment_len)
-    flat = dataset.offsets[pos][..., None] + starts[..., None] + np.arange(segment_len)
-    returns = (dataset.rewards[flat] * discount).sum(-1)
+    returns = _horizon_returns(dataset, pos, starts, int(horizon), gamma)
     y = (returns[1] > returns[0]).astype(np.float64)
     flip = rng.random(num_queries) < mistake_rate
     y[flip] = 1.0 - y[flip]
     y[np.abs(returns[1] - returns[0]) <= tie_threshold] = 0.5
     teacher = {"kind": "return", "num_queries": num_queries, "segment_len": segment_len,
                "tie_threshold": tie_threshold, "mistake_rate": mistake_rate, "gamma": gamma,
-               "seed": seed}
+               "seed": seed, "horizon": int(horizon)}
     return PreferenceSet.create(dataset.episode_ids[pos[0]], starts[0],
                                 dataset.episode_ids[pos[1]], starts[1], segment_len, y,
                                 dataset, source="scripted", teacher=teacher,
                                 query_id=np.arange(num_queries))
+
+
+def _horizon_returns(dataset: TrajectoryDataset, positions: np.ndarray, starts: np.ndarray,
+                     horizon: int, gamma: float, chunk: int = 2048) -> np.ndarray:
+    """Discounted return of the ``horizon`` steps from each start, cut at its episode's end.
+    positions, starts (..., Q) -> (..., Q); computed in chunks of queries to bound memory."""
+    assert dataset.rewards is not None
+    discount = gamma ** np.arange(horizon)
+    steps = np.arange(horizon)
+    flat_pos, flat_start = positions.reshape(-1), starts.reshape(-1)
+    out = np.empty(flat_pos.shape, dtype=np.float64)
+    for k in range(0, len(flat_pos), chunk):
+        pos, start = flat_pos[k:k + chunk, None], flat_start[k:k + chunk, None]
+        inside = start + steps < dataset.lengths[pos]
+        index = dataset.offsets[pos] + np.where(inside, start + steps, 0)
+        out[k:k + chunk] = (np.where(inside, dataset.rewards[index], 0.0) * discount).sum(-1)
+    return out.reshape(positions.shape)
 
 
 def as_preference_set(preferences: Any) -> PreferenceSet:

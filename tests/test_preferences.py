@@ -44,6 +44,29 @@ def test_scripted_labels_follow_true_returns(dataset):
         assert p["y"][k] == float(seg_return("j", k) > seg_return("i", k))
 
 
+def test_a_horizon_scores_the_steps_after_the_start_cut_at_the_episode_end(dataset):
+    p = scripted_preferences(dataset, num_queries=300, segment_len=5, seed=1, horizon=30,
+                             gamma=0.99)
+    assert p.metadata["teacher"]["horizon"] == 30 and (p["length"] == 5).all()
+
+    def horizon_return(side, k):
+        pos = dataset.position(p[f"episode_id_{side}"][k])
+        start = p[f"start_{side}"][k]
+        end = min(start + 30, dataset.lengths[pos])  # PointGoal episodes last 40 steps
+        rewards = dataset.rewards[dataset.offsets[pos] + start:dataset.offsets[pos] + end]
+        return float((rewards * 0.99 ** np.arange(len(rewards))).sum())
+
+    expected = [float(horizon_return("j", k) > horizon_return("i", k)) for k in range(300)]
+    assert p["y"].tolist() == expected
+    own = scripted_preferences(dataset, num_queries=300, segment_len=5, seed=1, gamma=0.99)
+    assert not np.array_equal(own["y"], p["y"])  # the horizon changes what is preferred
+    same = scripted_preferences(dataset, num_queries=300, segment_len=5, seed=1, gamma=0.99,
+                                horizon=5)
+    assert np.array_equal(same["y"], own["y"])
+    with pytest.raises(OPPOError, match="horizon must be a positive"):
+        scripted_preferences(dataset, num_queries=3, segment_len=5, horizon=0)
+
+
 def test_mistakes_and_ties(dataset):
     clean = scripted_preferences(dataset, num_queries=400, segment_len=5, seed=2)
     noisy = scripted_preferences(dataset, num_queries=400, segment_len=5, seed=2,

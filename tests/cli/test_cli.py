@@ -123,6 +123,11 @@ def test_label_writes_a_valid_set(tmp_path, store):
     from oppo_sb.preferences import PreferenceSet
     prefs = PreferenceSet.load(tmp_path / "p.zip")
     assert len(prefs) == 30 and np.all(prefs["length"] == 4)
+    assert prefs.metadata["teacher"]["horizon"] == 4
+    out = invoke("label", "minari:pointgoal-medium", "--queries", "30", "--segment-len", "4",
+                 "--horizon", "25", "-o", tmp_path / "h.zip")
+    assert out.exit_code == 0, out.output
+    assert PreferenceSet.load(tmp_path / "h.zip").metadata["teacher"]["horizon"] == 25
 
 
 def test_relabel_trains_a_reward_model_then_reuses_it(tmp_path, store):
