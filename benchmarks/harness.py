@@ -6,13 +6,18 @@
         --labels 500,1000,50000                                  # claim (d)
     python benchmarks/harness.py run --datasets hopper-medium --methods oppo \
         --variant z_dim=8 --variant alpha=0.1                    # appendix vs public code
+    python benchmarks/harness.py run --datasets hopper-medium-replay --methods oppo \
+        --steps 30000 --checkpoint-every 1000 --track-best        # long: resumes if stopped
+    python benchmarks/harness.py run --datasets hopper-medium --methods oppo \
+        --labels 50000 --horizon 200                               # the public code's teacher
     python benchmarks/harness.py table                           # rewrites RESULTS.md
     python benchmarks/harness.py context-use     # older OPPO rows: how much the policy reads z
 
 Every method sees the same dataset, the same scripted labels (by seed and count), the same
 number of gradient steps and the same 10 evaluation episodes (env seeds 1000..1009) with its
 final policy. Each finished run appends one JSON line to benchmarks/results.jsonl; a rerun
-skips what is already there. Rows carry their dataset's episode and step counts and mean
+skips what is already there, and an OPPO run stopped midway resumes from its last checkpoint
+(``--checkpoint-every``, bit-exact). Rows carry their dataset's episode and step counts and mean
 return (``data``), and a run on another build of a dataset (a rebuild from the same recipe
 on another machine gave other data) is refused rather than mixed into its table. OPPO runs
 add rows for the policy conditioned on the best and the worst dataset segment's embedding
@@ -97,17 +102,25 @@ def check_same_data(rows: list[dict[str, Any]], dataset: str, stamp: dict[str, A
                 "to start a table for this build")
 
 
+def teacher_horizon(spec: dict[str, Any]) -> int:
+    """Steps the scripted teacher scores from a segment's start (rows without the field, and
+    runs without --horizon, scored the segment itself)."""
+    return spec.get("horizon") or spec.get("segment_len", SEGMENT_LEN)
+
+
 def run_key(spec: dict[str, Any]) -> tuple[Any, ...]:
     return (spec["method"], spec["dataset"], spec["seed"], spec["steps"], spec["labels"],
-            spec["variant"], spec["preset"], spec.get("segment_len", SEGMENT_LEN))
+            spec["variant"], spec["preset"], spec.get("segment_len", SEGMENT_LEN),
+            teacher_horizon(spec))
 
 
 def label_tag(spec: dict[str, Any], seed: bool = True) -> str:
     """The labels' part of file names and dataset ids: count, seed (unless ``seed`` is False)
     and, when not the default, segment length, so runs with other labels never reuse these."""
     k = spec.get("segment_len", SEGMENT_LEN)
+    horizon = teacher_horizon(spec)
     return (f"l{spec['labels']}" + (f"-s{spec['seed']}" if seed else "")
-            + (f"-k{k}" if k != SEGMENT_LEN else ""))
+            + (f"-k{k}" if k != SEGMENT_LEN else "") + (f"-h{horizon}" if horizon != k else ""))
 
 
 def run_tag(spec: dict[str, Any], seed: bool = True) -> str:
@@ -199,7 +212,8 @@ def preferences_for(spec: dict[str, Any], data: Any) -> Any:
     path = RUNS / "prefs" / f"{slug(spec['dataset'])}-{label_tag(spec)}.zip"
     if path.exists():
         return PreferenceSet.load(path)
-    prefs = scripted_preferences(data, spec["labels"], spec["segment_len"], seed=spec["seed"])
+    prefs = scripted_preferences(data, spec["labels"], spec["segment_len"], seed=spec["seed"],
+                                 horizon=teacher_horizon(spec))
     prefs.save(path)
     return prefs
 
@@ -214,6 +228,7 @@ def _score_row(spec: dict[str, Any], method: str, returns: list[float], wall: fl
     norm = normalized_score(mean, refs)
     return {**{k: spec[k] for k in ("dataset", "seed", "steps", "labels", "variant", "preset",
                                     "segment_len", "data")},
+            "horizon": teacher_horizon(spec),
             "method": method, "score": mean, "score_std": std, "normalized": norm,
             "normalized_std": None if refs is None else 100 * std / (refs[1] - refs[0]),
             "returns": [float(r) for r in returns], "wall_s": round(wall, 1),
@@ -399,7 +414,8 @@ def command_run(args: argparse.Namespace) -> None:
             continue
         spec = {"method": method, "dataset": dataset, "seed": seed, "steps": args.steps,
                 "labels": labels, "variant": variant, "preset": args.preset,
-                "segment_len": args.segment_len, "data": stamps[dataset], "threads": args.threads,
+                "segment_len": args.segment_len, "horizon": args.horizon,
+                "data": stamps[dataset], "threads": args.threads,
                 "figures": str(figures_for(RESULTS)),
                 "checkpoint_every": args.checkpoint_every, "track_best": args.track_best,
                 "machine": machine(), "date": datetime.date.today().isoformat(),
@@ -484,6 +500,9 @@ def main() -> None:
     run.add_argument("--steps", type=int, default=5000, help="gradient steps, every method")
     run.add_argument("--labels", default="1000", help="scripted pairs (comma-separated)")
     run.add_argument("--segment-len", type=int, default=SEGMENT_LEN)
+    run.add_argument("--horizon", type=int, default=None,
+                     help="the scripted teacher scores this many steps from a segment's start "
+                     "(default: the segment; the public OPPO code: 200)")
     run.add_argument("--variant", action="append", help="OPPO config overrides k=v[,k=v]")
     run.add_argument("--preset", choices=tuple(PRESETS), default="cpu")
     run.add_argument("--jobs", type=int, default=1, help="runs at a time")

@@ -91,6 +91,15 @@ def test_segment_length_separates_runs_and_label_files():
     assert harness.label_tag(longer, seed=False) == "l1000-k50"  # z-space figures (seed 0)
 
 
+def test_the_teachers_horizon_separates_runs_and_label_files():
+    default = _row("oppo", 0, 0.0)
+    assert harness.run_key(default) == harness.run_key({**default, "horizon": None}) \
+        == harness.run_key({**default, "horizon": 20})  # rows from before the option
+    far = {**default, "horizon": 200}
+    assert harness.run_key(far) != harness.run_key(default)
+    assert harness.label_tag(far) == "l1000-s0-h200" and harness.label_tag(default) == "l1000-s0"
+
+
 def test_config_layers_paper_preset_variant_and_budget():
     spec = {"dataset": "hopper-medium", "preset": "cpu", "steps": 1000, "method": "oppo-a",
             "variant": "z_dim=8,margin=2.0"}
