@@ -168,7 +168,8 @@ def train(
     segment_len: int = typer.Option(None, help="Scripted segment length (default: "
                                     "context_len)."),
     steps: int = typer.Option(None, help="Gradient steps (default: 100000; 1000 for the "
-                              "embedded task). With --resume: train until this total."),
+                              "embedded task; 0 saves the untrained model). With --resume: "
+                              "train until this total."),
     output: Path = typer.Option(Path("oppo_model.zip"), "--output", "-o", help="Model file."),
     config: Path = typer.Option(None, "--config", "-c", help="YAML file of OPPOConfig fields."),
     seed: int = typer.Option(0, help="Seed of the model, sampling and the scripted teacher."),
@@ -180,7 +181,7 @@ def train(
                                  "the dataset's env)."),
     eval_freq: int = typer.Option(0, help="Evaluate every N gradient steps (0: only at the "
                                   "end)."),
-    eval_episodes: int = typer.Option(10, help="Episodes per evaluation."),
+    eval_episodes: int = typer.Option(10, help="Episodes per evaluation (0: no evaluation)."),
     checkpoint_freq: int = typer.Option(0, help="Save a checkpoint every N steps next to "
                                         "--output (0: never)."),
     resume: Path = typer.Option(None, help="Continue training from this model file."),
@@ -201,15 +202,29 @@ def train(
                       "behaviour).")
         data = toy_dataset(150, seed=0)
         base: dict[str, Any] = EMBEDDED_CONFIG
-        total = steps or EMBEDDED_STEPS
+        total = EMBEDDED_STEPS if steps is None else steps
     else:
         data = _dataset(dataset)
-        base, total = {}, steps or 100_000
+        base, total = {}, 100_000 if steps is None else steps
+    for name, value, least in (("--steps", total, 0), ("--eval-episodes", eval_episodes, 0),
+                               ("--eval-freq", eval_freq, 0), ("--queries", queries, 1),
+                               ("--checkpoint-freq", checkpoint_freq, 0), ("--seed", seed, 0),
+                               ("--segment-len", 1 if segment_len is None else segment_len, 1)):
+        if value < least:
+            raise OPPOError(f"{name} must be >= {least}, got {value}")
+    if eval_freq > 0 and eval_episodes == 0:
+        raise OPPOError("--eval-freq needs --eval-episodes >= 1")
+    if (output if output.suffix else output.with_suffix(".zip")).is_dir():
+        raise OPPOError(f"-o {output} is a folder; give a model file name such as "
+                        f"{output / 'model.zip'}")
     cfg = _load_config(config, config_fields, base)
+    env_id = eval_env or (data.env_spec.id if data.env_spec is not None else None)
+    if env_id is not None and eval_episodes > 0:
+        _make_vec_env(env_id, 1).close()  # an env that cannot be made fails before training
     if preferences is not None:
         prefs = PreferenceSet.load(preferences)
     else:
-        length = segment_len or cfg.context_len
+        length = cfg.context_len if segment_len is None else segment_len
         console.print(f"[bold yellow]SCRIPTED PREFERENCES[/]: no --preferences given, so a "
                       f"scripted teacher labels {queries} pairs of {length}-step segments by "
                       "their true return.")
@@ -227,7 +242,6 @@ def train(
         remaining = total
     if log_dir is not None:
         model.set_logger(configure(str(log_dir), ["csv", "tensorboard"]))
-    env_id = eval_env or (data.env_spec.id if data.env_spec is not None else None)
     callbacks: list[Any] = []
     if eval_freq > 0:
         if env_id is None:
@@ -242,7 +256,7 @@ def train(
                 reset_num_timesteps=resume is None, log_interval=100 if log_dir else 0)
     path = model.save(output)
     console.print(f"Saved {path} ({model.num_timesteps} gradient steps).")
-    if env_id is None or data.rewards is None:
+    if env_id is None or data.rewards is None or eval_episodes == 0:
         return
     mean, std = _evaluate(model, env_id, eval_episodes, seed)
     returns = data.episode_returns()

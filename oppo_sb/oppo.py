@@ -134,6 +134,9 @@ class OPPO:
         self.action_space = action_space
         self.config = (config or OPPOConfig()).replace(**overrides) if overrides \
             else (config or OPPOConfig())
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int | np.integer)
+                                 or not 0 <= seed < 2**32):
+            raise OPPOError(f"seed must be an integer in [0, 2**32), got {seed!r}")
         self.seed = int(np.random.default_rng().integers(2**31)) if seed is None else int(seed)
         self.device = resolve_device(device)
         self.precision = resolve_precision(precision, self.device)
@@ -217,8 +220,9 @@ class OPPO:
         """Train on ``dataset`` (MinariDataset, Minari id or TrajectoryDataset) with
         ``preferences`` (an ``oppo-prefs`` path or PreferenceSet) for ``total_steps``
         gradient steps. Callbacks see one ``on_step`` per gradient step."""
-        if total_steps < 0:
-            raise OPPOError(f"total_steps must be >= 0, got {total_steps}")
+        if isinstance(total_steps, bool) or not isinstance(total_steps, int | np.integer) \
+                or total_steps < 0:
+            raise OPPOError(f"total_steps must be an integer >= 0, got {total_steps!r}")
         data = as_trajectory_dataset(dataset)
         prefs = as_preference_set(preferences)
         self._check_data(data, prefs)

@@ -326,6 +326,8 @@ def scripted_preferences(dataset: TrajectoryDataset, num_queries: int = 500,
         windows, which rewards staying alive); default ``segment_len``, the segment's own
         return
     """
+    if segment_len < 1:
+        raise OPPOError(f"segment_len must be >= 1, got {segment_len}")
     horizon = segment_len if horizon is None else horizon
     if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or horizon < 1:
         raise OPPOError(f"horizon must be a positive number of steps, got {horizon!r}")

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from oppo_sb import OPPOError, PreferenceSet, TrajectoryDataset
+from oppo_sb import OPPOError, PreferenceSet, TrajectoryDataset, scripted_preferences
 
 
 def test_empty_preference_set(model, dataset, prefs):
@@ -45,3 +45,16 @@ def test_inf_in_dataset():
 def test_wrong_kind_of_dataset(model, prefs):
     with pytest.raises(OPPOError, match="cannot read a dataset from int"):
         model.learn(3, prefs, total_steps=1)
+
+
+def test_non_integer_steps_and_bad_seeds_are_one_line(env, dataset, prefs):
+    from oppo_sb import OPPO
+    from tests.conftest import TINY
+
+    with pytest.raises(OPPOError, match="total_steps must be an integer >= 0, got '5'"):
+        OPPO(env, config=TINY, seed=0).learn(dataset, prefs, total_steps="5")
+    for seed in (-1, 2**32, 1.5):
+        with pytest.raises(OPPOError, match="seed must be an integer"):
+            OPPO(env, config=TINY, seed=seed)
+    with pytest.raises(OPPOError, match="segment_len must be >= 1"):
+        scripted_preferences(dataset, 10, segment_len=0)

@@ -200,3 +200,27 @@ def test_periodic_evaluation_and_checkpoints(tmp_path):
         "m_10_steps.zip", "m_20_steps.zip"]
     header = (tmp_path / "logs" / "progress.csv").read_text().splitlines()[0]
     assert "eval/mean_reward" in header
+
+
+@pytest.mark.parametrize(("option", "value", "message"), [
+    ("--steps", "-1", "--steps must be >= 0"), ("--eval-episodes", "-2", "--eval-episodes"),
+    ("--seed", "-1", "--seed must be >= 0"), ("--segment-len", "0", "--segment-len must be"),
+    ("--queries", "0", "--queries must be >= 1"),
+    ("--eval-env", "NoSuchEnv-v9", "NoSuchEnv-v9")])
+def test_bad_train_options_fail_before_training_and_keep_the_old_model(tmp_path, option,
+                                                                       value, message):
+    keep = tmp_path / "keep.zip"
+    keep.write_bytes(b"an earlier model")
+    out = invoke("train", "--steps", "5", option, value, "-o", keep)
+    assert out.exit_code == 2 and message in out.stderr, out.output
+    assert len(out.stderr.strip().splitlines()) == 1
+    assert keep.read_bytes() == b"an earlier model"
+
+
+def test_zero_steps_and_zero_eval_episodes_mean_zero(tmp_path):
+    from oppo_sb import OPPO
+
+    out = invoke("train", "--steps", "0", "--eval-episodes", "0", "-o", tmp_path / "m.zip")
+    assert out.exit_code == 0, out.output
+    assert OPPO.load(tmp_path / "m.zip").num_timesteps == 0
+    assert "policy under z*" not in out.output
