@@ -3,6 +3,8 @@
     python benchmarks/throughput.py                 # about 4 minutes on 2 CPU cores
     python benchmarks/throughput.py --device cuda   # the same on a GPU (benchmarks/gpu_check.sh)
     python benchmarks/throughput.py --preset cpu    # the benchmarks' small model
+    python benchmarks/throughput.py --preset cpu --quality-steps 300 --rounds 0 \
+        --emulated-bf16                             # HIM loss after 300 steps, fp32 vs bf16
 
 Everything runs in one process on the same machine, optimised and baseline in alternating
 rounds (median of the rounds), memory in child processes so each peak RSS is its own.
@@ -178,8 +180,15 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--preset", choices=sorted(PRESETS), default="paper")
     parser.add_argument("--train-steps", type=int, default=4, help="steps per timed round")
-    parser.add_argument("--rounds", type=int, default=5, help="alternating timed rounds")
+    parser.add_argument("--rounds", type=int, default=5,
+                        help="alternating timed rounds (0 with --quality-steps: only that)")
     parser.add_argument("--memory-steps", type=int, default=5)
+    parser.add_argument("--quality-steps", type=int, default=0,
+                        help="also train fp32 and bf16 this many steps from one seed and "
+                        "compare their HIM losses")
+    parser.add_argument("--emulated-bf16", action="store_true",
+                        help="with --quality-steps: run bf16 even where it is only emulated "
+                        "(same arithmetic, slower)")
     parser.add_argument("--child-memory", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--baseline", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--steps", type=int, default=5, help=argparse.SUPPRESS)
@@ -209,6 +218,11 @@ def main() -> None:
     config = OPPOConfig(**PRESETS[args.preset])
     dataset = synthetic_dataset(100, 1000)
     prefs = scripted_preferences(dataset, 1000, config.context_len, seed=0)
+    if args.quality_steps:
+        print(quality_row(config, dataset, prefs, str(device), args.quality_steps,
+                          args.emulated_bf16))
+        if args.rounds == 0:
+            return
     rows: list[tuple[str, float, float, str]] = []
     flops = 0.0
     models = {}
@@ -253,6 +267,29 @@ def main() -> None:
         ratio = ours / theirs if better == "higher" else theirs / ours
         print(f"{name:<44}{ours:>10.2f}{theirs:>10.2f}{ratio:>7.2f}x")
     print("(ratio > 1 means oppo-sb is better)")
+
+
+def quality_row(config: OPPOConfig, dataset: TrajectoryDataset, prefs: object, device: str,
+                steps: int, emulated: bool) -> str:
+    """HIM loss (mean of the last 10% of steps) after ``steps`` steps in fp32 and in bf16,
+    same seed, same batches, same dropout masks."""
+    import oppo_sb.device
+
+    if emulated:
+        oppo_sb.device._cpu_flags = lambda: frozenset({"amx_bf16"})  # type: ignore[assignment]
+    if not native_bf16(torch.device(device)):
+        return "HIM loss fp32 vs bf16: skipped (no bf16 here; --emulated-bf16 runs it anyway)"
+    losses = {}
+    for precision in ("fp32", "bf16"):
+        model = new_model(config, device, precision)
+        torch.manual_seed(0)
+        started = time.perf_counter()
+        values = [model.train_step(dataset, prefs)["him_loss"] for _ in range(steps)]
+        losses[precision] = (float(np.mean(values[-max(steps // 10, 1):])),
+                             time.perf_counter() - started)
+    (fp32, t32), (bf16, t16) = losses["fp32"], losses["bf16"]
+    return (f"HIM loss after {steps} steps: fp32 {fp32:.4f} ({t32:.0f} s), bf16 {bf16:.4f} "
+            f"({t16:.0f} s{', emulated' if emulated else ''}): bf16/fp32 {bf16 / fp32:.3f}")
 
 
 def _baseline_act(model: OPPO, n_envs: int, reps: int) -> float:
