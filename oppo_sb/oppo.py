@@ -468,6 +468,8 @@ class OPPO:
         if obs.shape[-1:] != (obs_dim,) or obs.ndim not in (1, 2) or obs.size == 0:
             raise OPPOError(f"observation has shape {obs.shape}; expected ({obs_dim},) or "
                             f"(n_envs, {obs_dim})")
+        if not np.isfinite(obs).all():  # before any history changes
+            raise OPPOError("observation contains NaN or inf")
         obs = obs.reshape(-1, obs_dim)
         starts = _episode_starts(episode_start, len(obs))
         if state is None:

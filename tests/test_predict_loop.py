@@ -132,3 +132,15 @@ def test_a_state_loop_begun_with_state_none_keeps_the_plain_history(trained):
 def test_episode_start_of_the_wrong_length_is_rejected(trained):
     with pytest.raises(OPPOError, match="episode_start has 3 entries for a batch of 2"):
         trained.predict(np.zeros((2, 2), np.float32), episode_start=np.ones(3, bool))
+
+
+def test_a_rejected_observation_leaves_the_plain_history_as_it_was(trained):
+    obs = np.random.default_rng(6).uniform(-1, 1, (3, 2)).astype(np.float32)
+    trained.reset()
+    expected = [trained.predict(o)[0] for o in obs]
+    trained.reset()
+    got = [trained.predict(obs[0])[0]]
+    with pytest.raises(OPPOError, match="NaN"):
+        trained.predict(np.array([np.nan, 0.0], np.float32))
+    got += [trained.predict(o)[0] for o in obs[1:]]
+    np.testing.assert_array_equal(np.stack(got), np.stack(expected))
