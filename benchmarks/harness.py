@@ -153,6 +153,13 @@ def append_results(rows: list[dict[str, Any]], path: Path | None = None) -> None
         os.fsync(fh.fileno())
 
 
+def write_atomically(path: Path, text: str) -> None:
+    """Write beside ``path``, then rename into place: a reader sees the old or the new file."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
 def invocation() -> str:
     """This run's command line, as the tables print it."""
     return "python benchmarks/harness.py " + shlex.join(sys.argv[1:])
@@ -328,9 +335,7 @@ def train_resumably(spec: dict[str, Any], data: Any, prefs: Any, config: Any,
                                     "normalized": normalized_score(score, data.ref_scores)}
         done = model.num_timesteps >= spec["steps"]
         model.save(final if done else checkpoint)
-        tmp = progress_file.with_name(progress_file.name + ".tmp")
-        tmp.write_text(json.dumps(progress))
-        os.replace(tmp, progress_file)
+        write_atomically(progress_file, json.dumps(progress))
     checkpoint.unlink(missing_ok=True)
     return model, progress
 
@@ -479,9 +484,7 @@ def command_context_use(args: argparse.Namespace) -> None:
         print(f"{row['method']} {row['dataset']} seed {row['seed']} {row['variant']}: "
               f"{row['context_use']}", flush=True)
     if todo:  # rewritten whole, then renamed into place; no 'run' may append meanwhile
-        tmp = RESULTS.with_name(RESULTS.name + ".tmp")
-        tmp.write_text("".join(json.dumps(r) + "\n" for r in rows))
-        os.replace(tmp, RESULTS)
+        write_atomically(RESULTS, "".join(json.dumps(r) + "\n" for r in rows))
     print(f"{len(todo)} rows updated", flush=True)
 
 

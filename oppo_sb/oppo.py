@@ -315,17 +315,18 @@ class OPPO:
         loss = loss_him + cfg.alpha * loss_pm + cfg.beta * loss_norm
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        # Each network's norm once; clipped with its own, or with the norm over both.
+        utils = torch.nn.utils
+        nets = [list(net.parameters()) for net in (self.encoder, self.policy)]
+        encoder_norm, policy_norm = (
+            utils.get_total_norm([p.grad for p in ps if p.grad is not None]) for ps in nets)
         if cfg.clip_per_network:
-            encoder_norm = torch.nn.utils.clip_grad_norm_(self.encoder.parameters(),
-                                                          cfg.grad_clip)
-            policy_norm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(),
-                                                         cfg.grad_clip)
-        else:  # one norm over both; logged per network before clipping all the same
-            encoder_norm, policy_norm = (torch.linalg.vector_norm(torch.stack(
-                [torch.linalg.vector_norm(p.grad) for p in net.parameters()
-                 if p.grad is not None])) for net in (self.encoder, self.policy))
-            torch.nn.utils.clip_grad_norm_(
-                [*self.encoder.parameters(), *self.policy.parameters()], cfg.grad_clip)
+            for params, norm in zip(nets, (encoder_norm, policy_norm), strict=True):
+                utils.clip_grads_with_norm_(params, cfg.grad_clip, norm)
+        else:
+            utils.clip_grads_with_norm_([*nets[0], *nets[1]], cfg.grad_clip,
+                                        torch.linalg.vector_norm(
+                                            torch.stack([encoder_norm, policy_norm])))
         self.optimizer.step()
 
         # Step 2: z*, on the same embeddings with the encoder held fixed.
@@ -335,9 +336,7 @@ class OPPO:
         self.z_optimizer.step()
 
         with torch.no_grad():
-            decided = weight > 0
-            nearer = (z_pos - self.z_star).norm(dim=-1) < (z_neg - self.z_star).norm(dim=-1)
-            accuracy = (nearer & decided).sum() / decided.sum()  # NaN when all pairs tie
+            accuracy = _preference_accuracy(self.z_star, z_pos, z_neg, weight)
             # One device-to-host copy for every figure (one sync per step on a GPU).
             values = torch.stack([loss_him, loss_pm, loss_norm, loss_z, loss, encoder_norm,
                                   policy_norm, accuracy]).float().tolist()
@@ -375,8 +374,8 @@ class OPPO:
             y = torch.as_tensor(val_prefs["y"][rows], dtype=torch.float32, device=self.device)
             z_i, z_j = self._encode_batch(seg_i), self._encode_batch(seg_j)
             z_pos, z_neg, weight = order_pairs(z_i, z_j, y)
-            self.logger.record("eval/pref_accuracy_heldout",
-                               _preference_accuracy(self.z_star.detach(), z_pos, z_neg, weight))
+            self.logger.record("eval/pref_accuracy_heldout", float(
+                _preference_accuracy(self.z_star.detach(), z_pos, z_neg, weight)))
         self.logger.record("train/precision", self.precision, exclude="tensorboard")
         self.logger.record("time/iterations_per_second", steps_per_second)
         self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
@@ -546,7 +545,7 @@ class OPPO:
     @torch.inference_mode()
     def _act(self, observations: np.ndarray, actions: np.ndarray, timesteps: np.ndarray,
              mask: np.ndarray, context: Any) -> np.ndarray:
-        if not np.isfinite(observations).all():
+        if not np.isfinite(observations).all():  # a caller's state or HistoryWrapper dict
             raise OPPOError("observation contains NaN or inf")
         _set_training(self.policy, False)
         batch = self._to_torch(Batch(observations, actions, timesteps, mask))
@@ -627,13 +626,12 @@ class OPPO:
 
 
 def _preference_accuracy(z_star: torch.Tensor, z_pos: torch.Tensor, z_neg: torch.Tensor,
-                         weight: torch.Tensor) -> float:
-    """Share of non-tie pairs whose preferred segment is nearer to z*."""
+                         weight: torch.Tensor) -> torch.Tensor:
+    """Share of non-tie pairs whose preferred segment is nearer to z*: a 0-d tensor, NaN when
+    every pair ties (no device sync, so a training step reads it back with its losses)."""
     decided = weight > 0
-    if not bool(decided.any()):
-        return float("nan")
     nearer = (z_pos - z_star).norm(dim=-1) < (z_neg - z_star).norm(dim=-1)
-    return float(nearer[decided].float().mean())
+    return (nearer & decided).sum() / decided.sum()
 
 
 def _set_training(module: torch.nn.Module, training: bool) -> None:
