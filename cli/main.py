@@ -19,8 +19,11 @@ from rich.console import Console
 from rich.table import Table
 
 from oppo_sb.config import OPPOConfig
+from oppo_sb.device import resolve_device, resolve_precision
 from oppo_sb.envs.build import Budget
 from oppo_sb.errors import OPPOError
+from oppo_sb.save_util import check_output
+from oppo_sb.save_util import model_path as with_zip_suffix
 
 app = typer.Typer(help="Offline Preference-guided Policy Optimization (OPPO) from the shell.",
                   no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False)
@@ -44,20 +47,59 @@ def _main(debug: bool = typer.Option(False, "--debug", help="Show Python traceba
 
 
 def friendly(func: F) -> F:
-    """Turn user errors into one line on stderr and exit code 2 (tracebacks with --debug)."""
+    """The CLI's one error boundary: any failure becomes one line on stderr and exit code 2
+    (the traceback with --debug). Expected bad input arrives as OPPOError or OSError, whose
+    line names the input and the fix; anything else is reported as unexpected."""
 
     @functools.wraps(func)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return func(*args, **kwargs)
-        except (OPPOError, FileNotFoundError, IsADirectoryError, PermissionError) as exc:
+        except (typer.Exit, typer.Abort):
+            raise
+        except Exception as exc:
             if _state["debug"]:
                 traceback.print_exc()
-            message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-            typer.echo(f"error: {message}", err=True)
+            text = str(exc).splitlines()[0] if str(exc).strip() else type(exc).__name__
+            if not isinstance(exc, OPPOError | OSError):
+                text = (f"unexpected {type(exc).__name__}: {text[:200]} (rerun with --debug "
+                        "for the traceback)")
+            typer.echo(f"error: {text}", err=True)
             raise typer.Exit(2) from None
 
     return wrapper  # type: ignore[return-value]
+
+
+def _check_counts(*checks: tuple[str, int, int]) -> None:
+    """(option, value, least) triples: every count is checked before any work is done."""
+    for name, value, least in checks:
+        if value < least:
+            raise OPPOError(f"{name} must be >= {least}, got {value}")
+
+
+def _prefs_output(output: Path) -> None:
+    """A preference set's -o (folder or .zip) is checked before any work is done."""
+    from oppo_sb.save_util import check_output
+
+    zipped = output.suffix == ".zip"
+    if not zipped and output.exists() and not (output / "metadata.json").exists():
+        raise OPPOError(f"-o {output} exists and is not a preference set; choose another path")
+    check_output(output, "-o", folder=not zipped)
+
+
+def _read_context(path: Path) -> np.ndarray:
+    """A ``--context`` .npy file: a plain array of numbers, never a pickle."""
+    if not path.is_file():
+        raise OPPOError(f"--context {path} does not exist")
+    try:
+        z = np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as exc:
+        raise OPPOError(f"--context {path} is not a .npy array of numbers ("
+                        f"{str(exc).splitlines()[0][:80]}); write z with numpy.save") from None
+    if not isinstance(z, np.ndarray) or not np.issubdtype(z.dtype, np.number):
+        raise OPPOError(f"--context {path} must hold one array of numbers; write z with "
+                        "numpy.save")
+    return z
 
 
 # ---------------------------------------------------------------------------------- config
@@ -206,17 +248,14 @@ def train(
     else:
         data = _dataset(dataset)
         base, total = {}, 100_000 if steps is None else steps
-    for name, value, least in (("--steps", total, 0), ("--eval-episodes", eval_episodes, 0),
-                               ("--eval-freq", eval_freq, 0), ("--queries", queries, 1),
-                               ("--checkpoint-freq", checkpoint_freq, 0), ("--seed", seed, 0),
-                               ("--segment-len", 1 if segment_len is None else segment_len, 1)):
-        if value < least:
-            raise OPPOError(f"{name} must be >= {least}, got {value}")
+    _check_counts(("--steps", total, 0), ("--eval-episodes", eval_episodes, 0),
+                  ("--eval-freq", eval_freq, 0), ("--queries", queries, 1),
+                  ("--checkpoint-freq", checkpoint_freq, 0), ("--seed", seed, 0),
+                  ("--segment-len", 1 if segment_len is None else segment_len, 1))
     if eval_freq > 0 and eval_episodes == 0:
         raise OPPOError("--eval-freq needs --eval-episodes >= 1")
-    if (output if output.suffix else output.with_suffix(".zip")).is_dir():
-        raise OPPOError(f"-o {output} is a folder; give a model file name such as "
-                        f"{output / 'model.zip'}")
+    check_output(with_zip_suffix(output), "-o")
+    resolve_precision(precision, resolve_device(device))
     cfg = _load_config(config, config_fields, base)
     env_id = eval_env or (data.env_spec.id if data.env_spec is not None else None)
     if env_id is not None and eval_episodes > 0:
@@ -234,6 +273,10 @@ def train(
             raise OPPOError("--resume continues with the model file's own config; drop "
                             "--config and the config options")
         model = OPPO.load(resume, device=device, precision=precision)
+        if model.dataset_id is not None and data.dataset_id != model.dataset_id:
+            raise OPPOError(f"--resume continues training on the model's dataset "
+                            f"{model.dataset_id!r} (its state normalisation comes from it), "
+                            f"not {data.dataset_id!r}; pass --dataset minari:{model.dataset_id}")
         remaining = max(total - model.num_timesteps, 0)
         console.print(f"Resuming {resume} at step {model.num_timesteps}; {remaining} to go.")
     else:
@@ -283,12 +326,11 @@ def evaluate(
     """Evaluate a model with SB3's evaluate_policy: raw and normalised return."""
     from oppo_sb import OPPO
 
+    _check_counts(("--episodes", episodes, 1), ("--seed", seed, 0))
     model = OPPO.load(model_path, device="cpu")
     env_id = env or model.env_id
     if env_id is None:
         raise OPPOError("the model does not know its environment; pass --env")
-    if episodes < 1:
-        raise OPPOError("--episodes must be >= 1")
     z = None
     if context in ("best", "worst"):
         spec = dataset or model.dataset_id
@@ -301,7 +343,7 @@ def evaluate(
         if path.suffix != ".npy":
             raise OPPOError(f"--context must be z_star, best, worst or a .npy file, not "
                             f"{context!r}")
-        z = np.load(path, allow_pickle=False)
+        z = _read_context(path)
     with model.using_context(z):
         mean, std = _evaluate(model, env_id, episodes, seed)
     console.print(f"{model_path} on {env_id}, {episodes} episodes, context {context}")
@@ -329,6 +371,9 @@ def label(
     """Label segment pairs with a scripted teacher (true returns) as an oppo-prefs set."""
     from oppo_sb.preferences import scripted_preferences
 
+    _check_counts(("--queries", queries, 1), ("--segment-len", segment_len, 1),
+                  ("--seed", seed, 0), ("--horizon", 1 if horizon is None else horizon, 1))
+    _prefs_output(output)
     data = _dataset(dataset)
     prefs = scripted_preferences(data, queries, segment_len, tie_threshold, mistake_rate,
                                  gamma, seed, horizon=horizon)
@@ -358,6 +403,11 @@ def convert(
         read_label_file,
     )
 
+    if length is not None:
+        _check_counts(("--length", length, 1))
+    if not source.exists():
+        raise OPPOError(f"{source} does not exist")
+    _prefs_output(output)
     data = _dataset(dataset)
     if is_imitation_file(source):
         prefs = from_imitation(data, source)
@@ -394,21 +444,31 @@ def relabel(
     the dataset whose rewards are the learned ones, for any offline RL library."""
     from oppo_sb.data import TrajectoryDataset, load_minari
     from oppo_sb.envs.recording import check_new_id
-    from oppo_sb.reward import RewardModel, relabelled_id
+    from oppo_sb.reward import SCALINGS, RewardModel, relabelled_id
 
     if (preferences is None) == (reward_model is None):
         raise OPPOError("give either --preferences (train a reward model) or --reward-model "
                         "(use a trained one)")
+    _check_counts(("--steps", steps, 0), ("--batch-size", batch_size, 1), ("--seed", seed, 0))
+    if not np.isfinite(learning_rate) or learning_rate <= 0:
+        raise OPPOError(f"--learning-rate must be a finite number > 0, got {learning_rate}")
+    if scale not in SCALINGS:
+        raise OPPOError(f"--scale must be one of {', '.join(SCALINGS)}, not {scale!r}")
+    try:
+        widths = [int(h) for h in hidden.split(",")]
+    except ValueError:
+        raise OPPOError(f"--hidden must be comma-separated integers, got {hidden!r}") from None
+    if any(w < 1 for w in widths):
+        raise OPPOError(f"--hidden widths must be >= 1, got {hidden!r}")
+    if reward_model is None:
+        check_output(with_zip_suffix(save_model), "--save-model")
+    resolve_device(device)
     source = load_minari(dataset)
     output_id = output_id or relabelled_id(source.id)
     check_new_id(output_id)  # before training, not after
     if reward_model is not None:
         model = RewardModel.load(reward_model, device=device)
     else:
-        try:
-            widths = [int(h) for h in hidden.split(",")]
-        except ValueError:
-            raise OPPOError(f"--hidden must be comma-separated integers, got {hidden!r}") from None
         data = TrajectoryDataset.from_minari(source)
         model = RewardModel.for_dataset(data, hidden=widths, seed=seed, device=device)
         metrics = model.fit(data, preferences, steps=steps, batch_size=batch_size,
@@ -477,6 +537,7 @@ def datasets_build(
     from oppo_sb.datasets import TASKS, parse_alias
     from oppo_sb.envs.build import Builder
 
+    _check_counts(("--seed", seed, 0))
     alias = parse_alias(target.removeprefix("minari:"))
     if alias is not None:
         task, kinds = alias[0], [alias[1]]
@@ -516,6 +577,7 @@ def datasets_demos(
 
     if task not in ("Lift", "Can"):
         raise OPPOError(f"unknown manipulation task {task!r}; choose Lift or Can")
+    _check_counts(("--episodes", episodes, 1), ("--seed", seed, 0))
     dataset, summary = record_demos(task, episodes, proficiency, seed, dataset_id)
     returns = [float(e.rewards.sum()) for e in dataset.iterate_episodes()]
     success = summary["success"]
@@ -555,6 +617,9 @@ def inspect_model(
     """Print a model's config and where z* sits among dataset segment embeddings."""
     from oppo_sb import OPPO
 
+    _check_counts(("--segments", segments, 2), ("--seed", seed, 0))
+    if plot is not None:
+        check_output(plot, "--plot")
     model = OPPO.load(model_path, device="cpu")
     table = Table("field", "value", title=f"{model_path} ({model.num_timesteps} steps, "
                   f"dataset {model.dataset_id}, env {model.env_id})")

@@ -21,7 +21,7 @@ import os
 import shutil
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -66,6 +66,22 @@ class Budget:
     """Environments stepped together in training; the rollouts batch their predictions."""
     learning_starts: int = 5_000
     """SAC only: random actions before the first update."""
+
+    def __post_init__(self) -> None:
+        positive = ("max_train_steps", "eval_every", "eval_episodes", "checkpoint_every",
+                    "n_envs")
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if str(f.type) == "int" and (isinstance(value, bool) or not isinstance(value, int)
+                                         or value < (f.name in positive)):
+                least = 1 if f.name in positive else 0
+                raise OPPOError(f"build budget {f.name} must be an integer >= {least}, got "
+                                f"{value!r}")
+        if not 0 < self.medium_fraction <= 1:
+            raise OPPOError("build budget medium_fraction must be in (0, 1]")
+        if not self.net_arch or any(n < 1 for n in self.net_arch):
+            raise OPPOError(f"build budget net_arch must be positive layer sizes, got "
+                            f"{self.net_arch}")
 
 
 @dataclass

@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, fields
 from typing import Any
 
 from oppo_sb.errors import OPPOError
+
+NON_NEGATIVE = ("warmup_steps",)
+"""Integer fields where 0 is allowed (every other integer field must be positive)."""
 
 
 @dataclass(frozen=True)
@@ -81,33 +85,30 @@ class OPPOConfig:
     """Fraction of preference pairs held out to log z*'s preference accuracy."""
 
     def __post_init__(self) -> None:
-        positive = ("context_len", "batch_size", "pref_batch_size", "n_layer", "embed_dim",
-                    "ffn_mult", "encoder_heads", "policy_heads", "z_dim", "max_timestep",
-                    "max_segment_len")
-        for name in positive:
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
-                raise OPPOError(f"config field {name} must be a positive integer, got {value!r}")
-        for name in ("alpha", "beta", "margin", "learning_rate", "weight_decay", "grad_clip",
-                     "z_star_lr", "z_star_weight_decay", "dropout"):
-            value = getattr(self, name)
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or value < 0:
-                raise OPPOError(f"config field {name} must be a number >= 0, got {value!r}")
+        for f in fields(self):
+            value, kind = getattr(self, f.name), str(f.type)
+            if kind == "bool" and not isinstance(value, bool):
+                raise OPPOError(f"config field {f.name} must be true or false, got {value!r}")
+            if kind == "str" and not isinstance(value, str):
+                raise OPPOError(f"config field {f.name} must be a string, got {value!r}")
+            if kind == "int" and (isinstance(value, bool) or not isinstance(value, int)
+                                  or value < (0 if f.name in NON_NEGATIVE else 1)):
+                least = "an integer >= 0" if f.name in NON_NEGATIVE else "a positive integer"
+                raise OPPOError(f"config field {f.name} must be {least}, got {value!r}")
+            if kind == "float" and (isinstance(value, bool) or not isinstance(value, int | float)
+                                    or not math.isfinite(value) or value < 0):
+                raise OPPOError(f"config field {f.name} must be a finite number >= 0, got "
+                                f"{value!r}")
         if self.dropout >= 1:
             raise OPPOError(f"config field dropout must be below 1, got {self.dropout}")
-        if not 0 <= self.pref_val_fraction < 1:
+        if self.pref_val_fraction >= 1:
             raise OPPOError("config field pref_val_fraction must be in [0, 1)")
-        if self.warmup_steps < 0:
-            raise OPPOError("config field warmup_steps must be >= 0")
-        if self.init not in ("gpt2", "torch"):
-            raise OPPOError(f"config field init must be 'gpt2' or 'torch', not {self.init!r}")
-        if not isinstance(self.clip_per_network, bool) or not isinstance(
-                self.normalize_states, bool):
-            raise OPPOError("config fields clip_per_network and normalize_states must be "
-                            "true or false")
-        if self.activation not in ("relu", "gelu"):
-            raise OPPOError(f"config field activation must be 'relu' or 'gelu', not "
-                            f"{self.activation!r}")
+        if self.learning_rate == 0:
+            raise OPPOError("config field learning_rate must be above 0")
+        for name, choices in (("init", ("gpt2", "torch")), ("activation", ("relu", "gelu"))):
+            if getattr(self, name) not in choices:
+                raise OPPOError(f"config field {name} must be {' or '.join(map(repr, choices))}"
+                                f", not {getattr(self, name)!r}")
         for heads in ("encoder_heads", "policy_heads"):
             if self.embed_dim % getattr(self, heads):
                 raise OPPOError(f"embed_dim ({self.embed_dim}) must be divisible by {heads}")

@@ -109,16 +109,23 @@ class TrajectoryDataset:
     def from_minari(cls, dataset: Any) -> TrajectoryDataset:
         """Read a ``minari.MinariDataset``; its T+1 observations are aligned as ``obs[:-1]``."""
         obs_space, act_space = dataset.observation_space, dataset.action_space
-        for name, space in (("observation", obs_space), ("action", act_space)):
-            if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
-                raise OPPOError(f"OPPO needs a flat Box {name} space, the dataset has {space}; "
-                                "flatten it first (gymnasium.wrappers.FlattenObservation)")
+        if not isinstance(act_space, gym.spaces.Box) or len(act_space.shape) != 1:
+            raise OPPOError(f"OPPO needs continuous actions (a 1-D Box), the dataset has "
+                            f"{act_space}; discrete or structured actions are not supported")
+        if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
+            raise OPPOError(f"OPPO needs flat Box observations, the dataset has {obs_space}; "
+                            "record it through gymnasium.wrappers.FlattenObservation")
         observations, actions, rewards, ids = [], [], [], []
-        for episode in dataset.iterate_episodes():
-            observations.append(np.asarray(episode.observations)[:-1])
-            actions.append(np.asarray(episode.actions))
-            rewards.append(np.asarray(episode.rewards))
-            ids.append(int(episode.id))
+        try:
+            for episode in dataset.iterate_episodes():
+                observations.append(np.asarray(episode.observations)[:-1])
+                actions.append(np.asarray(episode.actions))
+                rewards.append(np.asarray(episode.rewards))
+                ids.append(int(episode.id))
+        except (OSError, KeyError, ValueError) as exc:  # h5py reports damage as these
+            raise OPPOError(f"dataset {dataset.id!r} cannot be read ({type(exc).__name__}: "
+                            f"{str(exc).splitlines()[0][:80]}); its files are damaged: delete "
+                            "and rebuild or re-download it") from None
         return cls(observations, actions, rewards, ids, dataset_id=dataset.id,
                    observation_space=obs_space, action_space=act_space,
                    env_spec=minari_env_spec(dataset), ref_scores=minari_ref_scores(dataset))
@@ -254,16 +261,23 @@ def load_minari(spec: str) -> Any:
 
     dataset_id = resolve_dataset_id(spec)
     local = {d for d in minari.list_local_datasets()}
+    root = os.environ.get("MINARI_DATASETS_PATH", DEFAULT_DATASETS_PATH)
     if dataset_id in local:
-        return minari.load_dataset(dataset_id)
+        try:
+            return minari.load_dataset(dataset_id)
+        except Exception as exc:  # h5py, JSON or Minari's own errors for damaged files
+            raise OPPOError(f"local dataset {dataset_id!r} in {root} cannot be read "
+                            f"({type(exc).__name__}); its files are damaged: delete that folder "
+                            "and rebuild or re-download it") from None
     try:
         return minari.load_dataset(dataset_id, download=True)
     except Exception as exc:  # network down, unknown remote id, server error
-        root = os.environ.get("MINARI_DATASETS_PATH", DEFAULT_DATASETS_PATH)
+        reason = ("Minari's remote support is not installed" if isinstance(exc, ImportError)
+                  else "no such remote dataset, or no network")
         raise OPPOError(
             f"dataset {dataset_id!r} is not in the local Minari store ({root}) and could not "
-            f"be downloaded ({type(exc).__name__}); build it locally with "
-            f"'oppo-sb datasets build' or set MINARI_DATASETS_PATH") from None
+            f"be downloaded ({reason}); build it locally with 'oppo-sb datasets build', "
+            "check the id with 'oppo-sb datasets list', or set MINARI_DATASETS_PATH") from None
 
 
 def as_trajectory_dataset(dataset: Any) -> TrajectoryDataset:

@@ -12,6 +12,7 @@ At deployment the policy is conditioned on z* in every context token of its wind
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -36,7 +37,14 @@ from oppo_sb.errors import OPPOError
 from oppo_sb.history import ContextBuffer
 from oppo_sb.nets import ContextPolicy, HindsightEncoder
 from oppo_sb.preferences import PreferenceSet, as_preference_set
-from oppo_sb.save_util import box_from_json, box_to_json, model_path, read_model, write_model
+from oppo_sb.save_util import (
+    ModelData,
+    box_to_json,
+    check_finite,
+    model_path,
+    read_model,
+    write_model,
+)
 
 HISTORY_KEYS = ("observation", "action", "timestep", "mask")
 """Keys of the observation dict that ``oppo_sb.envs.HistoryWrapper`` produces."""
@@ -253,6 +261,7 @@ class OPPO:
             while self.num_timesteps < total:
                 metrics = self.train_step(data, train_prefs)
                 self.num_timesteps += 1
+                _check_diverged(metrics, self.num_timesteps)
                 for key, value in metrics.items():
                     self.logger.record_mean(f"train/{key}", value)
                 bar(metrics)
@@ -435,7 +444,11 @@ class OPPO:
             self._context = previous
 
     def _check_context(self, z: Any) -> torch.Tensor:
-        value = np.asarray(z, dtype=np.float32)
+        try:
+            value = np.asarray(z, dtype=np.float32)
+        except (TypeError, ValueError):
+            raise OPPOError(f"a context must be {self.config.z_dim} finite numbers, got "
+                            f"{type(z).__name__}") from None
         if value.shape != (self.config.z_dim,) or not np.isfinite(value).all():
             raise OPPOError(f"a context must be {self.config.z_dim} finite numbers, got shape "
                             f"{value.shape}")
@@ -592,37 +605,56 @@ class OPPO:
         """Read a model written by :meth:`save` (no pickle is involved). ``device`` and
         ``precision`` are chosen for this machine, whatever the model was trained with."""
         data, weights, optimizer = read_model(path)
+        source = model_path(path)
+        fields = ModelData(data, source)
+        check_finite(weights, source)
+        config = OPPOConfig.from_dict(fields.mapping("config"))
+        obs_space, act_space = fields.box("observation_space"), fields.box("action_space")
+        obs_dim = int(np.prod(obs_space.shape))
+        ref_scores = data.get("ref_scores")
+        if ref_scores is not None:
+            ref_scores = tuple(float(v) for v in fields.numbers("ref_scores", 2))
+        model = cls(obs_space, act_space, config, seed=fields.integer("seed", 2**32 - 1),
+                    device=device, precision=precision, **kwargs)
+        model.state_mean = fields.numbers("state_mean", obs_dim)
+        model.state_std = fields.numbers("state_std", obs_dim, positive=True)
+        model._stats_fitted = fields.flag("stats_fitted")
+        model.num_timesteps = fields.integer("num_timesteps")
+        model.dataset_id, model.env_id = fields.text("dataset_id"), fields.text("env_id")
+        model.ref_scores = ref_scores
+        model.trained_precision = fields.text("trained_precision", ("fp32", "bf16"))
+        rng_state = fields.mapping("rng_state")
         try:
-            config = OPPOConfig.from_dict(data["config"])
-            obs_space = box_from_json(data["observation_space"])
-            act_space = box_from_json(data["action_space"])
-            model = cls(obs_space, act_space, config, seed=int(data["seed"]), device=device,
-                        precision=precision, **kwargs)
             model.encoder.load_state_dict(_strip("encoder.", weights))
             model.policy.load_state_dict(_strip("policy.", weights))
             model.z_star.data.copy_(weights["z_star"])
-            model.state_mean = np.asarray(data["state_mean"], dtype=np.float32)
-            model.state_std = np.asarray(data["state_std"], dtype=np.float32)
-            model._stats_fitted = bool(data["stats_fitted"])
-            model.num_timesteps = int(data["num_timesteps"])
-            model.dataset_id = data["dataset_id"]
-            model.env_id = data["env_id"]
-            model.ref_scores = tuple(data["ref_scores"]) if data["ref_scores"] else None
-            model._rng.bit_generator.state = data["rng_state"]
-            model.trained_precision = data.get("trained_precision")
-            if model.trained_precision not in (None, "fp32", "bf16"):
-                raise ValueError(f"trained_precision {model.trained_precision!r}")
-            model._torch_rng = optimizer["torch_rng"]
+            model._rng.bit_generator.state = rng_state
+            torch_rng = optimizer["torch_rng"]
+            if torch_rng.dtype != torch.uint8 or torch_rng.shape != model._torch_rng.shape:
+                raise ValueError("torch_rng is not a torch generator state")
+            model._torch_rng = torch_rng
             _load_optimizer("encoder_policy", model.optimizer, optimizer)
             _load_optimizer("z_star", model.z_optimizer, optimizer)
-        except OPPOError:
-            raise
         except (KeyError, RuntimeError, ValueError, TypeError) as exc:
-            raise OPPOError(f"{model_path(path)} does not match this oppo-sb's model layout "
+            raise OPPOError(f"{source} does not match this oppo-sb's model layout "
                             f"({type(exc).__name__}: {str(exc).splitlines()[0][:120]})") from None
         if env is not None:
             model.set_env(env)
         return model
+
+
+DIVERGENCE_FIGURES = ("him_loss", "pm_loss", "norm_loss", "z_star_loss", "encoder_grad_norm",
+                      "policy_grad_norm")
+
+
+def _check_diverged(metrics: dict[str, float], step: int) -> None:
+    """Stop at the first step whose losses or gradients are not finite (the weights are no
+    longer usable), naming the figure: never a model that silently acts NaN."""
+    for name in DIVERGENCE_FIGURES:
+        if not math.isfinite(metrics[name]):
+            raise OPPOError(f"training diverged at step {step}: {name} is {metrics[name]}; "
+                            "lower learning_rate or z_star_lr, check the dataset's scale, and "
+                            "restart from an earlier checkpoint")
 
 
 def _preference_accuracy(z_star: torch.Tensor, z_pos: torch.Tensor, z_neg: torch.Tensor,

@@ -12,9 +12,8 @@ import csv
 import io
 import json
 import os
-import shutil
-import tempfile
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,6 +22,7 @@ import numpy as np
 
 from oppo_sb.data import Batch, TrajectoryDataset
 from oppo_sb.errors import OPPOError
+from oppo_sb.save_util import atomic_folder, atomic_zip, read_json
 
 FORMAT_NAME = "oppo-prefs"
 FORMAT_VERSION = 1
@@ -30,6 +30,8 @@ INT_COLUMNS = ("episode_id_i", "start_i", "episode_id_j", "start_j", "length")
 COLUMNS = (*INT_COLUMNS, "y")
 OPTIONAL_COLUMNS = ("annotator_id", "query_id", "split")
 HELD_OUT_SPLITS = ("val", "valid", "validation", "test")
+MAX_QUERIES = 10_000_000
+"""The scripted teacher's largest budget (its pairs then take about 0.5 GB)."""
 
 
 @dataclass
@@ -62,7 +64,10 @@ class PreferenceSet:
                     raise OPPOError(f"preference column {name} must hold integers")
                 values = values.astype(np.int64)
             else:
-                values = values.astype(np.float64)
+                try:
+                    values = values.astype(np.float64)
+                except (TypeError, ValueError):
+                    raise OPPOError("preference column y must hold numbers in [0, 1]") from None
             self.pairs[name] = values
         for name in OPTIONAL_COLUMNS:
             if name in self.pairs:
@@ -181,25 +186,13 @@ class PreferenceSet:
             raise OPPOError("the preference set has no metadata; build it with "
                             "PreferenceSet.create(..., dataset=...) or scripted_preferences")
         target = Path(path)
-        target.parent.mkdir(parents=True, exist_ok=True)
         files = {"metadata.json": json.dumps(self.metadata, indent=2).encode(),
                  "pairs.csv": self._csv_bytes()}
         if target.suffix == ".zip":
-            fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.")
-            with os.fdopen(fd, "wb") as fh, zipfile.ZipFile(fh, "w", zipfile.ZIP_DEFLATED) as zf:
-                for name, data in files.items():
-                    zf.writestr(name, data)
-            os.replace(tmp, target)
-            return target
+            return atomic_zip(target, files)
         if target.exists() and not (target / "metadata.json").exists():
             raise OPPOError(f"{target} exists and is not a preference set; choose another path")
-        tmp_dir = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}."))
-        for name, data in files.items():
-            (tmp_dir / name).write_bytes(data)
-        if target.exists():
-            shutil.rmtree(target)
-        os.replace(tmp_dir, target)
-        return target
+        return atomic_folder(target, files)
 
     def _csv_bytes(self) -> bytes:
         columns = [*COLUMNS, *(c for c in OPTIONAL_COLUMNS if c in self.pairs)]
@@ -217,19 +210,10 @@ class PreferenceSet:
         if not source.exists():
             raise OPPOError(f"preference set {source} does not exist; create one with "
                             "'oppo-sb label' or PreferenceSet.save")
-        if source.is_dir():
-            files = {p.name: p.read_bytes() for p in source.iterdir() if p.is_file()}
-        elif zipfile.is_zipfile(source):
-            with zipfile.ZipFile(source) as zf:
-                files = {Path(n).name: zf.read(n) for n in zf.namelist() if not n.endswith("/")}
-        else:
-            raise OPPOError(f"{source} is neither a preference folder nor a .zip of one")
+        files = _read_set_files(source)
         if "metadata.json" not in files:
             raise OPPOError(f"{source} has no metadata.json; it is not an oppo-prefs set")
-        try:
-            metadata = json.loads(files["metadata.json"])
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise OPPOError(f"{source}/metadata.json is not valid JSON ({exc})") from None
+        metadata = read_json(files["metadata.json"], f"{source}/metadata.json")
         if not isinstance(metadata, dict):
             raise OPPOError(f"{source}/metadata.json must hold a JSON object")
         _check_metadata(metadata)
@@ -242,6 +226,37 @@ class PreferenceSet:
         else:
             raise OPPOError(f"{source} has no pairs.csv, pairs.npz or pairs.parquet")
         return cls(pairs, metadata)
+
+
+SET_FILES = ("metadata.json", "pairs.csv", "pairs.npz", "pairs.parquet")
+
+
+def _read_set_files(source: Path) -> dict[str, bytes]:
+    """The set's own files, each taken by its exact path inside the set's root: the folder,
+    or a zip's top level (or its one top-level folder, as zipping a folder makes). Nothing
+    else in the folder or archive is read."""
+    if source.is_dir():
+        return {name: (source / name).read_bytes() for name in SET_FILES
+                if (source / name).is_file()}
+    try:
+        with zipfile.ZipFile(source) as zf:
+            names = set(zf.namelist())
+            roots = sorted({n.removesuffix("metadata.json") for n in names
+                            if n == "metadata.json"
+                            or (n.count("/") == 1 and n.endswith("/metadata.json"))})
+            if not roots:
+                raise OPPOError(f"{source} has no metadata.json at its top level; it is not "
+                                "an oppo-prefs set")
+            if len(roots) > 1:
+                raise OPPOError(f"{source} holds {len(roots)} preference sets "
+                                f"({', '.join(r or '/' for r in sorted(roots))}); zip one")
+            return {name: zf.read(roots[0] + name) for name in SET_FILES
+                    if roots[0] + name in names}
+    except zipfile.BadZipFile:
+        raise OPPOError(f"{source} is neither a preference folder nor a .zip of one") from None
+    except (zlib.error, EOFError, OSError) as exc:
+        raise OPPOError(f"{source} is corrupt or truncated ({type(exc).__name__}); re-create "
+                        "or re-download it") from None
 
 
 def dataset_metadata(dataset: TrajectoryDataset, source: str,
@@ -260,10 +275,26 @@ def _check_metadata(meta: dict[str, Any]) -> None:
     if meta.get("source") not in ("scripted", "human"):
         raise OPPOError(f"metadata source must be 'scripted' or 'human', not "
                         f"{meta.get('source')!r}")
+    if not isinstance(meta.get("dataset_id"), str | None):
+        raise OPPOError(f"metadata dataset_id must be a Minari id string, not "
+                        f"{meta['dataset_id']!r}")
+    for key in ("dataset_total_episodes", "dataset_total_steps"):
+        value = meta.get(key)
+        if key in meta and (isinstance(value, bool) or not isinstance(value, int)
+                            or not 0 <= value < 2**63):
+            raise OPPOError(f"metadata {key} must be a whole number >= 0, not {value!r}; fix "
+                            "metadata.json or drop the field")
+    if not isinstance(meta.get("teacher", {}), dict):
+        raise OPPOError("metadata teacher must be a JSON object")
 
 
 def _read_csv(data: bytes) -> dict[str, np.ndarray]:
-    reader = csv.reader(io.StringIO(data.decode("utf-8-sig")))
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise OPPOError(f"pairs.csv is not UTF-8 text (byte {exc.start}); save it as UTF-8 "
+                        "CSV") from None
+    reader = csv.reader(io.StringIO(text))
     try:
         header = [h.strip() for h in next(reader)]
     except StopIteration:
@@ -281,7 +312,10 @@ def _read_csv(data: bytes) -> dict[str, np.ndarray]:
         for name, value in zip(header, row, strict=True):
             try:
                 if name in INT_COLUMNS:
-                    columns[name].append(int(value))
+                    number = int(value)
+                    if not -2**63 <= number < 2**63:
+                        raise ValueError
+                    columns[name].append(number)
                 elif name == "y":
                     columns[name].append(float(value))
                 else:
@@ -300,6 +334,9 @@ def _read_npz(data: bytes) -> dict[str, np.ndarray]:
             return {k: npz[k] for k in npz.files}
     except ValueError as exc:
         raise OPPOError(f"pairs.npz cannot be read without pickle ({exc})") from None
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError) as exc:
+        raise OPPOError(f"pairs.npz is not a readable .npz archive ({type(exc).__name__}); "
+                        "write it with numpy.savez") from None
 
 
 def _read_parquet(data: bytes) -> dict[str, np.ndarray]:
@@ -307,7 +344,11 @@ def _read_parquet(data: bytes) -> dict[str, np.ndarray]:
         import pyarrow.parquet as pq
     except ImportError:
         raise OPPOError("pairs.parquet needs pyarrow: pip install pyarrow") from None
-    table = pq.read_table(io.BytesIO(data))
+    try:
+        table = pq.read_table(io.BytesIO(data))
+    except Exception as exc:  # pyarrow's own error types for a damaged file
+        raise OPPOError(f"pairs.parquet is not a readable Parquet file ({type(exc).__name__})"
+                        ) from None
     return {name: table.column(name).to_numpy() for name in table.column_names}
 
 
@@ -333,8 +374,8 @@ def scripted_preferences(dataset: TrajectoryDataset, num_queries: int = 500,
         raise OPPOError(f"horizon must be a positive number of steps, got {horizon!r}")
     if dataset.rewards is None:
         raise OPPOError("the scripted teacher needs a dataset with rewards")
-    if num_queries < 1:
-        raise OPPOError(f"num_queries must be >= 1, got {num_queries}")
+    if not 1 <= num_queries <= MAX_QUERIES:
+        raise OPPOError(f"num_queries must be in [1, {MAX_QUERIES:,}], got {num_queries}")
     if not 0 <= mistake_rate <= 1 or tie_threshold < 0 or not 0 < gamma <= 1:
         raise OPPOError("need 0 <= mistake_rate <= 1, tie_threshold >= 0, 0 < gamma <= 1")
     starts_per_episode = dataset.lengths - segment_len + 1

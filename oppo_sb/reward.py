@@ -29,7 +29,7 @@ from oppo_sb.data import (
 from oppo_sb.device import resolve_device
 from oppo_sb.errors import OPPOError
 from oppo_sb.preferences import PreferenceSet, as_preference_set
-from oppo_sb.save_util import read_model, write_model
+from oppo_sb.save_util import ModelData, check_finite, model_path, read_model, write_model
 
 SCALINGS = ("minmax", "standard", "none")
 
@@ -217,16 +217,25 @@ class RewardModel:
     @classmethod
     def load(cls, path: str | Path, device: str = "auto") -> RewardModel:
         data, weights, _ = read_model(path, kind="reward_model")
+        source = model_path(path)
+        fields = ModelData(data, source)
+        check_finite(weights, source)
+        hidden = data.get("hidden")
+        if not isinstance(hidden, list) or not all(
+                isinstance(h, int) and not isinstance(h, bool) and 0 < h < 2**16 for h in hidden):
+            raise OPPOError(f"{source}: field hidden must be a list of layer widths; the file is "
+                            "damaged or was not written by oppo-sb")
+        obs_dim = fields.integer("observation_dim", 2**20)
+        model = cls(obs_dim, fields.integer("action_dim", 2**20), hidden,
+                    fields.integer("seed", 2**32 - 1), device)
+        model.state_mean = fields.numbers("state_mean", obs_dim)
+        model.state_std = fields.numbers("state_std", obs_dim, positive=True)
+        model.dataset_id = fields.text("dataset_id")
+        model.metrics = dict(fields.mapping("metrics"))
         try:
-            model = cls(data["observation_dim"], data["action_dim"], data["hidden"],
-                        int(data["seed"]), device)
             model.net.load_state_dict(weights)
-            model.state_mean = np.asarray(data["state_mean"], np.float32)
-            model.state_std = np.asarray(data["state_std"], np.float32)
-            model.dataset_id = data["dataset_id"]
-            model.metrics = dict(data["metrics"])
         except (KeyError, RuntimeError, ValueError, TypeError) as exc:
-            raise OPPOError(f"{path} does not match this oppo-sb's reward model layout "
+            raise OPPOError(f"{source} does not match this oppo-sb's reward model layout "
                             f"({type(exc).__name__})") from None
         return model
 

@@ -10,11 +10,14 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import shutil
 import tempfile
 import zipfile
 import zlib
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import gymnasium as gym
 import numpy as np
@@ -40,21 +43,107 @@ def write_model(path: str | os.PathLike[str], data: dict[str, Any],
                 weights: dict[str, torch.Tensor], optimizer: dict[str, torch.Tensor],
                 kind: str = "oppo") -> Path:
     target = model_path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
     header = {"format_version": FORMAT_VERSION, "kind": kind, **data}
     payload = {"data": json.dumps(header, indent=2).encode(),
                "weights.safetensors": save_tensors(_contiguous(weights)),
                "optimizer.safetensors": save_tensors(_contiguous(optimizer))}
+    return atomic_zip(target, payload)
+
+
+# ----------------------------------------------------------------- writing and reading files
+def check_output(path: str | os.PathLike[str], option: str = "-o", folder: bool = False) -> Path:
+    """Refuse an output path that cannot be written, before any work is done: its nearest
+    existing parent must be a writable folder, and a file target must not be a folder."""
+    target = Path(path)
+    if target.is_dir() and not folder:
+        raise OPPOError(f"{option} {target} is a folder; give a file name (e.g. "
+                        f"{target / 'out.zip'})")
+    if target.exists() and not target.is_dir() and folder:
+        raise OPPOError(f"{option} {target} is a file; give a folder name or a .zip path")
+    parent = target.absolute().parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        raise OPPOError(f"{option} {target}: cannot write in {parent}; choose a writable folder")
+    return target
+
+
+def atomic_write(target: Path, write: Callable[[BinaryIO], None]) -> Path:
+    """Write a file through ``write(fh)`` under a temporary name, then rename it into place:
+    the target appears whole or not at all, and a failure leaves no temporary file."""
+    check_output(target, option="output")
+    target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "wb") as fh, zipfile.ZipFile(fh, "w", zipfile.ZIP_DEFLATED) as zf:
-            for name, blob in payload.items():
-                zf.writestr(name, blob)
+        with os.fdopen(fd, "wb") as fh:
+            write(fh)
         os.replace(tmp, target)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
     return target
+
+
+def atomic_zip(target: Path, entries: dict[str, bytes]) -> Path:
+    """A zip of ``entries`` (name -> bytes) written with :func:`atomic_write`."""
+
+    def write(fh: BinaryIO) -> None:
+        with zipfile.ZipFile(fh, "w", zipfile.ZIP_DEFLATED) as zf:
+            for name, blob in entries.items():
+                zf.writestr(name, blob)
+
+    return atomic_write(target, write)
+
+
+def atomic_folder(target: Path, files: dict[str, bytes]) -> Path:
+    """A folder of ``files`` built under a temporary name and renamed into place. An existing
+    folder is moved aside first and deleted only once the new one is in place, so a failure
+    at any point leaves the old folder as it was."""
+    check_output(target, option="output", folder=True)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp"))
+    old = None
+    try:
+        for name, blob in files.items():
+            (tmp / name).write_bytes(blob)
+        if target.exists():
+            old = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.",
+                                        suffix=".old"))
+            os.replace(target, old)
+        os.replace(tmp, target)
+    except BaseException:
+        if old is not None and not target.exists():
+            os.replace(old, target)
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    finally:
+        if old is not None and old.exists():
+            shutil.rmtree(old, ignore_errors=True)
+    return target
+
+
+MAX_JSON_BYTES = 64 << 20
+MAX_JSON_DEPTH = 32
+_JSON_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"')
+
+
+def read_json(blob: bytes, what: str) -> Any:
+    """Parse JSON from a file of unknown origin: at most 64 MiB and 32 levels of nesting,
+    so no input can exhaust memory or the parser's recursion."""
+    if len(blob) > MAX_JSON_BYTES:
+        raise OPPOError(f"{what} holds {len(blob) >> 20} MiB of JSON (at most "
+                        f"{MAX_JSON_BYTES >> 20} MiB); it is not a file oppo-sb wrote")
+    brackets = np.frombuffer(_JSON_STRING.sub(b"", blob), dtype=np.uint8)
+    depth = np.cumsum(np.isin(brackets, (91, 123)).astype(np.int64)
+                      - np.isin(brackets, (93, 125)))
+    if len(depth) and depth.max() > MAX_JSON_DEPTH:
+        raise OPPOError(f"{what} nests JSON {int(depth.max())} levels deep (at most "
+                        f"{MAX_JSON_DEPTH}); it is not a file oppo-sb wrote")
+    try:
+        return json.loads(blob)
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
+        reason = str(exc).splitlines()[0][:80]
+        raise OPPOError(f"{what} is not valid JSON ({reason}); the file is damaged") from None
 
 
 def read_model(path: str | os.PathLike[str], kind: str = "oppo"
@@ -75,10 +164,7 @@ def read_model(path: str | os.PathLike[str], kind: str = "oppo"
     except (zipfile.BadZipFile, zlib.error, EOFError, OSError) as exc:
         raise OPPOError(f"{source} is corrupt or truncated ({exc}); re-save or re-download "
                         "the model") from None
-    try:
-        data = json.loads(blobs["data"])
-    except (json.JSONDecodeError, UnicodeDecodeError):
-        raise OPPOError(f"{source} has an unreadable data entry; the file is corrupt") from None
+    data = read_json(blobs["data"], f"{source} (its data entry)")
     version = data.get("format_version") if isinstance(data, dict) else None
     if version != FORMAT_VERSION:
         raise OPPOError(f"{source} uses model format version {version!r}; this oppo-sb reads "
@@ -97,6 +183,93 @@ def read_model(path: str | os.PathLike[str], kind: str = "oppo"
     return data, weights, optimizer
 
 
+class ModelData:
+    """The ``data`` entry of a model file, read field by field against the format: a field
+    of the wrong type, size or range is one line naming it, before anything uses it."""
+
+    def __init__(self, data: dict[str, Any], source: Path | str) -> None:
+        self.data, self.source = data, source
+
+    def _value(self, key: str) -> Any:
+        if key not in self.data:
+            raise OPPOError(f"{self.source} lacks the field {key!r}; it is not a model file of "
+                            "this oppo-sb")
+        return self.data[key]
+
+    def _bad(self, key: str, expected: str) -> OPPOError:
+        shown = repr(self.data.get(key))
+        shown = shown if len(shown) <= 40 else shown[:37] + "..."
+        return OPPOError(f"{self.source}: field {key} must be {expected}, not {shown}; the "
+                         "file is damaged or was not written by oppo-sb")
+
+    def integer(self, key: str, high: int = 2**63 - 1) -> int:
+        value = self._value(key)
+        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= high:
+            raise self._bad(key, f"a whole number in [0, {high}]")
+        return value
+
+    def flag(self, key: str) -> bool:
+        value = self._value(key)
+        if not isinstance(value, bool):
+            raise self._bad(key, "true or false")
+        return value
+
+    def text(self, key: str, choices: tuple[str, ...] | None = None) -> str | None:
+        """A string or null (None when the field is absent too)."""
+        value = self.data.get(key)
+        if value is not None and (not isinstance(value, str)
+                                  or (choices is not None and value not in choices)):
+            raise self._bad(key, "null or " + (" / ".join(choices) if choices else "a string"))
+        return value
+
+    def mapping(self, key: str) -> dict[str, Any]:
+        value = self._value(key)
+        if not isinstance(value, dict):
+            raise self._bad(key, "a JSON object")
+        return value
+
+    def numbers(self, key: str, size: int | None, positive: bool = False) -> np.ndarray:
+        """A list of ``size`` finite numbers (> 0 with ``positive``) as float32."""
+        value = self._value(key)
+        ok = isinstance(value, list) and (size is None or len(value) == size) and all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in value)
+        array = np.asarray(value, dtype=np.float64) if ok else np.zeros(0)
+        if not ok or not np.isfinite(array).all() or (positive and (array <= 0).any()):
+            count = "" if size is None else f"{size} "
+            raise self._bad(key, f"a list of {count}finite {'positive ' if positive else ''}"
+                            "numbers")
+        return array.astype(np.float32)
+
+    def box(self, key: str) -> gym.spaces.Box:
+        space = self.mapping(key)
+        shape, dtype = space.get("shape"), space.get("dtype")
+        if space.get("type") != "Box" or not isinstance(shape, list) or not all(
+                isinstance(n, int) and not isinstance(n, bool) and 0 < n < 2**20 for n in shape) \
+                or dtype not in ("float32", "float64"):
+            raise self._bad(key, "a Box space (type Box, a shape of positive sizes, dtype "
+                            "float32 or float64)")
+        size = int(np.prod(shape))
+        bounds = []
+        for end in ("low", "high"):
+            values = space.get(end)
+            if not isinstance(values, list) or len(values) != size or not all(
+                    (isinstance(v, int | float) and not isinstance(v, bool) and v == v)
+                    or v in ("inf", "-inf") for v in values):
+                raise self._bad(key, f"a Box space whose {end} holds {size} numbers")
+            bounds.append(np.array([float(v) for v in values], dtype=dtype).reshape(shape))
+        if (bounds[0] > bounds[1]).any():
+            raise self._bad(key, "a Box space with low <= high")
+        return gym.spaces.Box(bounds[0], bounds[1], tuple(shape), dtype=np.dtype(dtype).type)
+
+
+def check_finite(tensors: dict[str, torch.Tensor], source: Path | str) -> None:
+    """Refuse weights holding NaN or inf: a model built from them would act NaN silently."""
+    for name, tensor in tensors.items():
+        if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+            raise OPPOError(f"{source}: weight {name} holds NaN or inf; the model diverged or "
+                            "the file is damaged: retrain or use an earlier checkpoint")
+
+
 def _contiguous(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return {k: v.detach().cpu().contiguous() for k, v in tensors.items()}
 
@@ -110,12 +283,3 @@ def box_to_json(space: gym.spaces.Space[Any]) -> dict[str, Any]:
         raise OPPOError(f"OPPO needs Box spaces, got {space}")
     return {"type": "Box", "shape": list(space.shape), "dtype": str(space.dtype),
             "low": _floats(space.low), "high": _floats(space.high)}
-
-
-def box_from_json(data: dict[str, Any]) -> gym.spaces.Box:
-    if data.get("type") != "Box":
-        raise OPPOError(f"unsupported space in model file: {data.get('type')!r}")
-    shape, dtype = tuple(data["shape"]), np.dtype(data["dtype"])
-    low = np.array([float(v) for v in data["low"]], dtype=dtype).reshape(shape)
-    high = np.array([float(v) for v in data["high"]], dtype=dtype).reshape(shape)
-    return gym.spaces.Box(low, high, shape, dtype=dtype.type)
