@@ -143,10 +143,13 @@ def _load_config(path: Path | None, overrides: dict[str, Any],
     if path is not None:
         import yaml
 
+        if not path.is_file():
+            raise OPPOError(f"--config {path} does not exist")
         try:
-            loaded = yaml.safe_load(path.read_text())
-        except yaml.YAMLError as exc:
-            raise OPPOError(f"{path} is not valid YAML ({str(exc).splitlines()[0]})") from None
+            loaded = yaml.safe_load(path.read_bytes().decode("utf-8"))
+        except (yaml.YAMLError, UnicodeDecodeError) as exc:
+            raise OPPOError(f"--config {path} is not valid YAML text "
+                            f"({str(exc).splitlines()[0][:80]})") from None
         if not isinstance(loaded, dict):
             raise OPPOError(f"{path} must hold a mapping of OPPOConfig fields")
         values.update(loaded)

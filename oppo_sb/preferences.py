@@ -329,6 +329,8 @@ def _read_csv(data: bytes) -> dict[str, np.ndarray]:
 
 
 def _read_npz(data: bytes) -> dict[str, np.ndarray]:
+    if not data.startswith(b"PK"):
+        raise OPPOError("pairs.npz is not a readable .npz archive; write it with numpy.savez")
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as npz:
             return {k: npz[k] for k in npz.files}

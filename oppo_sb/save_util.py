@@ -171,7 +171,7 @@ def read_model(path: str | os.PathLike[str], kind: str = "oppo"
                         f"version {FORMAT_VERSION}: load it with the oppo-sb that wrote it")
     found = data.get("kind", "oppo")
     if found != kind:
-        reader = KINDS.get(found)
+        reader = KINDS.get(found) if isinstance(found, str) else None
         hint = f"; read it with {reader}" if reader else ""
         raise OPPOError(f"{source} holds a {found!r} model, not {kind!r}{hint}")
     try:
