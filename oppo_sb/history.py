@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from oppo_sb.errors import OPPOError
+
 
 @dataclass
 class ContextBuffer:
@@ -31,9 +33,21 @@ class ContextBuffer:
     @classmethod
     def from_state(cls, state: tuple[np.ndarray, ...]) -> ContextBuffer:
         """A private copy of a ``predict`` state, so the caller's arrays are never changed."""
-        observations, actions, timesteps, lengths = (np.array(a) for a in state)
-        return cls(observations.astype(np.float32), actions.astype(np.float32),
-                   timesteps.astype(np.int64), lengths.astype(np.int64))
+        try:
+            with np.errstate(over="ignore", invalid="ignore"):  # out-of-range values: refused
+                observations, actions, timesteps, lengths = (np.array(a, dtype=t) for a, t in zip(
+                    state, (np.float32, np.float32, np.int64, np.int64), strict=True))
+        except (TypeError, ValueError, OverflowError):
+            raise OPPOError("state must be the 4 arrays a previous predict call returned "
+                            "(observations, actions, timesteps, lengths); pass state=None to "
+                            "start afresh") from None
+        n, k = observations.shape[:2] if observations.ndim == 3 else (-1, -1)
+        if actions.ndim != 3 or actions.shape[:2] != (n, k) or timesteps.shape != (n, k) \
+                or lengths.shape != (n,) or (lengths < 0).any():
+            raise OPPOError("state arrays disagree in shape (observations (N, K, S), actions "
+                            "(N, K, A), timesteps (N, K), lengths (N,) >= 0); pass the state "
+                            "predict returned, or state=None")
+        return cls(observations, actions, timesteps, lengths)
 
     def copy(self) -> ContextBuffer:
         return ContextBuffer.from_state(self.as_state())

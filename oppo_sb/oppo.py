@@ -140,6 +140,11 @@ class OPPO:
                             "actions, e.g. with gymnasium.wrappers.RescaleAction")
         self.observation_space = observation_space
         self.action_space = action_space
+        if isinstance(config, dict):
+            config = OPPOConfig.from_dict(config)
+        if config is not None and not isinstance(config, OPPOConfig):
+            raise OPPOError(f"config must be an OPPOConfig or a dict of its fields, got "
+                            f"{type(config).__name__}")
         self.config = (config or OPPOConfig()).replace(**overrides) if overrides \
             else (config or OPPOConfig())
         if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int | np.integer)
@@ -231,6 +236,9 @@ class OPPO:
         if isinstance(total_steps, bool) or not isinstance(total_steps, int | np.integer) \
                 or total_steps < 0:
             raise OPPOError(f"total_steps must be an integer >= 0, got {total_steps!r}")
+        if isinstance(log_interval, bool) or not isinstance(log_interval, int | np.integer):
+            raise OPPOError(f"log_interval must be an integer (0: no progress records), got "
+                            f"{log_interval!r}")
         data = as_trajectory_dataset(dataset)
         prefs = as_preference_set(preferences)
         self._check_data(data, prefs)
@@ -414,6 +422,9 @@ class OPPO:
     def encode(self, segments: Batch) -> np.ndarray:
         """Embeddings z (B, Z) of raw (unnormalised) dataset segments, e.g. from
         ``TrajectoryDataset.gather``."""
+        if not isinstance(segments, Batch):
+            raise OPPOError(f"segments must be a Batch (e.g. from TrajectoryDataset.gather), "
+                            f"got {type(segments).__name__}")
         states = np.asarray(segments.states, dtype=np.float32)
         if states.ndim != 3 or states.shape[-1] != self.observation_space.shape[0]:
             raise OPPOError(f"segments must have states of shape (B, T, "
@@ -474,8 +485,12 @@ class OPPO:
         """
         if isinstance(observation, dict):
             return self._predict_history(observation, context), None
-        obs = np.asarray(observation, dtype=np.float32)
         obs_dim = self.observation_space.shape[0]
+        try:
+            obs = np.asarray(observation, dtype=np.float32)
+        except (TypeError, ValueError):
+            raise OPPOError(f"observation must be numbers of shape ({obs_dim},) or (n_envs, "
+                            f"{obs_dim}), got {type(observation).__name__}") from None
         single = obs.ndim == 1
         if obs.shape[-1:] != (obs_dim,) or obs.ndim not in (1, 2) or obs.size == 0:
             raise OPPOError(f"observation has shape {obs.shape}; expected ({obs_dim},) or "
@@ -491,8 +506,7 @@ class OPPO:
         else:
             self._disown(state)
             buffer = ContextBuffer.from_state(state)
-            if buffer.observations.shape[:2] != (len(obs), self.config.context_len) \
-                    or buffer.observations.shape[2:] != (obs_dim,) \
+            if buffer.observations.shape != (len(obs), self.config.context_len, obs_dim) \
                     or buffer.actions.shape[2:] != self.action_space.shape:
                 raise OPPOError(f"state holds {buffer.observations.shape[0]} envs of "
                                 f"{buffer.observations.shape[1]} steps but the model expects "
@@ -558,8 +572,12 @@ class OPPO:
     @torch.inference_mode()
     def _act(self, observations: np.ndarray, actions: np.ndarray, timesteps: np.ndarray,
              mask: np.ndarray, context: Any) -> np.ndarray:
-        if not np.isfinite(observations).all():  # a caller's state or HistoryWrapper dict
-            raise OPPOError("observation contains NaN or inf")
+        if not (np.isfinite(observations).all() and np.isfinite(actions).all()):
+            raise OPPOError("the history (a caller's state or HistoryWrapper dict) contains NaN "
+                            "or inf")
+        if timesteps.min(initial=0) < 0 or timesteps.max(initial=0) >= self.config.max_timestep:
+            raise OPPOError(f"history timesteps must be in [0, {self.config.max_timestep}); "
+                            "start a new episode with episode_start=True")
         _set_training(self.policy, False)
         batch = self._to_torch(Batch(observations, actions, timesteps, mask))
         if context is not None:

@@ -369,6 +369,15 @@ def scripted_preferences(dataset: TrajectoryDataset, num_queries: int = 500,
         windows, which rewards staying alive); default ``segment_len``, the segment's own
         return
     """
+    for name, count in (("num_queries", num_queries), ("segment_len", segment_len),
+                        ("seed", seed)):
+        if isinstance(count, bool) or not isinstance(count, int | np.integer):
+            raise OPPOError(f"{name} must be an integer, got {count!r}")
+    for name, number in (("tie_threshold", tie_threshold), ("mistake_rate", mistake_rate),
+                         ("gamma", gamma)):
+        if isinstance(number, bool) or not isinstance(number, int | float) \
+                or not np.isfinite(number):
+            raise OPPOError(f"{name} must be a finite number, got {number!r}")
     if segment_len < 1:
         raise OPPOError(f"segment_len must be >= 1, got {segment_len}")
     horizon = segment_len if horizon is None else horizon

@@ -151,3 +151,31 @@ def test_model_file_fields_load_or_fail_in_one_line(saved, tmp_path_factory, key
         return
     action, _ = model.predict(data.observations[0])  # what loads must act finitely
     assert np.isfinite(action).all()
+
+
+ARRAYS = st.one_of(
+    JSON, st.builds(np.zeros, st.lists(st.integers(0, 6), max_size=3).map(tuple)),
+    st.builds(lambda n, v: np.full(n, v), st.integers(0, 4),
+              st.floats(allow_nan=True, allow_infinity=True)))
+
+
+@FUZZ
+@given(st.integers(0, 5), st.one_of(st.none(), ARRAYS), st.integers(0, 4), ARRAYS,
+       st.one_of(st.none(), st.booleans(), ARRAYS))
+def test_predict_acts_or_fails_in_one_line(saved, replace_obs, obs, slot, part, start):
+    """A valid observation and state with one piece replaced by generated junk."""
+    root, data = saved
+    model = OPPO.load(root / "model.zip", device="cpu")
+    observation = data.observations[:2]
+    _, state = model.predict(observation, episode_start=True)
+    if slot < 4:
+        state = tuple(part if k == slot else a for k, a in enumerate(state))
+    kept = model._history.copy() if model._history is not None else None
+    try:
+        action, _ = model.predict(observation if replace_obs else obs, state, start)
+    except Exception as exc:
+        one_line(exc)
+        return
+    assert np.isfinite(action).all() and action.shape[-1] == data.act_dim
+    if slot < 4:  # a changed state is the caller's: the model's own history stays as it was
+        np.testing.assert_array_equal(model._history.observations, kept.observations)
