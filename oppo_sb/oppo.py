@@ -575,9 +575,9 @@ class OPPO:
         if not (np.isfinite(observations).all() and np.isfinite(actions).all()):
             raise OPPOError("the history (a caller's state or HistoryWrapper dict) contains NaN "
                             "or inf")
-        if timesteps.min(initial=0) < 0 or timesteps.max(initial=0) >= self.config.max_timestep:
-            raise OPPOError(f"history timesteps must be in [0, {self.config.max_timestep}); "
-                            "start a new episode with episode_start=True")
+        if timesteps.min(initial=0) < 0:  # above max_timestep they share its last embedding
+            raise OPPOError("history timesteps must be >= 0; pass the state predict returned, "
+                            "or episode_start=True to start afresh")
         _set_training(self.policy, False)
         batch = self._to_torch(Batch(observations, actions, timesteps, mask))
         if context is not None:
