@@ -75,6 +75,7 @@ def atomic_write(target: Path, write: Callable[[BinaryIO], None]) -> Path:
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, 0o666 & ~_umask())  # mkstemp's 0600 would hide the file from others
         with os.fdopen(fd, "wb") as fh:
             write(fh)
         os.replace(tmp, target)
@@ -82,6 +83,12 @@ def atomic_write(target: Path, write: Callable[[BinaryIO], None]) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return target
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def atomic_zip(target: Path, entries: dict[str, bytes]) -> Path:
@@ -102,6 +109,7 @@ def atomic_folder(target: Path, files: dict[str, bytes]) -> Path:
     check_output(target, option="output", folder=True)
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp"))
+    tmp.chmod(0o777 & ~_umask())
     old = None
     try:
         for name, blob in files.items():

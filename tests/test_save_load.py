@@ -130,3 +130,32 @@ def test_not_a_model_file(tmp_path):
         OPPO.load(tmp_path / "x.zip")
     with pytest.raises(OPPOError, match="does not exist"):
         OPPO.load(tmp_path / "missing.zip")
+
+
+def test_a_model_file_of_version_0_1_still_loads_and_acts_the_same():
+    """tests/data/oppo-0.1-model.zip: TINY, 30 steps on toy_dataset(20) with 40 scripted
+    pairs, seed 0; the actions are a plain predict loop from PointGoal reset(seed=3)."""
+    from pathlib import Path
+
+    import gymnasium as gym
+
+    from oppo_sb import OPPO
+
+    here = Path(__file__).parent / "data"
+    model = OPPO.load(here / "oppo-0.1-model.zip", device="cpu")
+    expected = np.load(here / "oppo-0.1-actions.npy")
+    env = gym.make("oppo_sb/PointGoal-v0")
+    obs, _ = env.reset(seed=3)
+    for step, want in enumerate(expected):
+        action, _ = model.predict(obs)
+        np.testing.assert_allclose(action, want, rtol=1e-5, atol=1e-6, err_msg=f"step {step}")
+        obs, *_ = env.step(action)
+
+
+def test_saved_files_follow_the_umask(trained, tmp_path):
+    import os
+
+    path = trained.save(tmp_path / "m.zip")
+    mask = os.umask(0)
+    os.umask(mask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~mask
