@@ -33,38 +33,21 @@ class HistoryWrapper(gym.Wrapper[dict[str, np.ndarray], np.ndarray, np.ndarray, 
             raise OPPOError(f"context_len must be >= 1, got {context_len}")
         assert isinstance(obs_space, gym.spaces.Box) and isinstance(act_space, gym.spaces.Box)
         self.context_len = context_len
-
-        def stacked(space: gym.spaces.Box) -> gym.spaces.Box:
-            # Padded slots hold zeros, so zero must lie inside the bounds.
-            low = np.minimum(np.tile(space.low, (context_len, 1)), 0)
-            high = np.maximum(np.tile(space.high, (context_len, 1)), 0)
-            return gym.spaces.Box(low.astype(np.float32), high.astype(np.float32),
-                                  dtype=np.float32)
-
-        self.observation_space = gym.spaces.Dict({  # type: ignore[assignment]
-            "observation": stacked(obs_space),
-            "action": stacked(act_space),
-            "timestep": gym.spaces.Box(0, np.iinfo(np.int64).max, (context_len,), np.int64),
-            "mask": gym.spaces.MultiBinary(context_len),
-        })
+        self.observation_space = ContextBuffer.observation_space(  # type: ignore[assignment]
+            obs_space, act_space, context_len)
         self._buffer = ContextBuffer.empty(1, context_len, obs_space.shape[0],
                                            act_space.shape[0])
-
-    def _observation(self) -> dict[str, np.ndarray]:
-        b = self._buffer
-        return {"observation": b.observations[0].copy(), "action": b.actions[0].copy(),
-                "timestep": b.timesteps[0].copy(), "mask": b.mask[0].astype(np.int8)}
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
               ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         obs, info = self.env.reset(seed=seed, options=options)
         self._buffer.clear(np.ones(1, dtype=bool))
         self._buffer.push(np.asarray(obs, dtype=np.float32)[None])
-        return self._observation(), info
+        return self._buffer.as_observation(), info
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], Any, bool, bool,
                                                 dict[str, Any]]:
         self._buffer.record(np.asarray(action, dtype=np.float32).reshape(1, -1))
         obs, reward, terminated, truncated, info = self.env.step(action)
         self._buffer.push(np.asarray(obs, dtype=np.float32)[None])
-        return self._observation(), reward, terminated, truncated, info
+        return self._buffer.as_observation(), reward, terminated, truncated, info

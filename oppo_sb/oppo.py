@@ -46,8 +46,6 @@ from oppo_sb.save_util import (
     write_model,
 )
 
-HISTORY_KEYS = ("observation", "action", "timestep", "mask")
-"""Keys of the observation dict that ``oppo_sb.envs.HistoryWrapper`` produces."""
 PENDING_CALLS = 8
 """Stateless predict calls whose state may still come back as an explicit-state loop's."""
 HELD_OUT_EVAL_PAIRS = 512
@@ -129,7 +127,7 @@ class OPPO:
         else:
             self.env = _as_vec_env(env)
             observation_space, action_space = self.env.observation_space, self.env.action_space
-        observation_space = _base_observation_space(observation_space)
+        observation_space = ContextBuffer.step_space(observation_space)
         for name, space in (("observation", observation_space), ("action", action_space)):
             if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
                 raise OPPOError(f"OPPO needs a flat Box {name} space, got {space}")
@@ -207,7 +205,7 @@ class OPPO:
 
     def set_env(self, env: Any) -> None:
         vec = _as_vec_env(env)
-        if _base_observation_space(vec.observation_space).shape != self.observation_space.shape \
+        if ContextBuffer.step_space(vec.observation_space).shape != self.observation_space.shape \
                 or vec.action_space.shape != self.action_space.shape:
             raise OPPOError("the env's spaces differ from the model's")
         self.env = vec
@@ -514,8 +512,7 @@ class OPPO:
                                 "own sizes; pass state=None, episode_start=True to start afresh")
         buffer.clear(starts)
         buffer.push(obs)
-        actions = self._act(buffer.observations, buffer.actions, buffer.timesteps, buffer.mask,
-                            context)
+        actions = self._act(buffer, context)
         buffer.record(actions)
         out_state = buffer.as_state()
         if state is None:  # the caller's copy never aliases the model's own history
@@ -550,28 +547,17 @@ class OPPO:
         return history
 
     def _predict_history(self, observation: dict[str, Any], context: Any) -> np.ndarray:
-        missing = [k for k in HISTORY_KEYS if k not in observation]
-        if missing:
-            raise OPPOError(f"a dict observation must come from HistoryWrapper (keys "
-                            f"{', '.join(HISTORY_KEYS)}); missing {', '.join(missing)}")
-        obs = np.asarray(observation["observation"], dtype=np.float32)
-        single = obs.ndim == 2
-        shape = (self.config.context_len, self.observation_space.shape[0])
-        if obs.shape[-2:] != shape:
-            raise OPPOError(f"HistoryWrapper observation has shape {obs.shape}; the model "
-                            f"expects (..., {shape[0]}, {shape[1]}): use context_len="
-                            f"{shape[0]}")
-        K, S, A = self.config.context_len, shape[1], self.action_space.shape[0]
-        obs = obs.reshape(-1, K, S)
-        acts = np.asarray(observation["action"], dtype=np.float32).reshape(-1, K, A)
-        steps = np.asarray(observation["timestep"]).astype(np.int64).reshape(-1, K)
-        mask = np.asarray(observation["mask"]).astype(bool).reshape(-1, K)
-        actions = self._act(obs, acts, steps, mask, context)
+        buffer, single = ContextBuffer.from_observation(
+            observation, self.config.context_len, self.observation_space.shape[0],
+            self.action_space.shape[0])
+        actions = self._act(buffer, context)
         return actions[0] if single else actions
 
     @torch.inference_mode()
-    def _act(self, observations: np.ndarray, actions: np.ndarray, timesteps: np.ndarray,
-             mask: np.ndarray, context: Any) -> np.ndarray:
+    def _act(self, history: ContextBuffer, context: Any) -> np.ndarray:
+        """The newest step's action for every row of ``history`` (both predict paths)."""
+        observations, actions, timesteps = history.observations, history.actions, \
+            history.timesteps
         if not (np.isfinite(observations).all() and np.isfinite(actions).all()):
             raise OPPOError("the history (a caller's state or HistoryWrapper dict) contains NaN "
                             "or inf")
@@ -579,7 +565,7 @@ class OPPO:
             raise OPPOError("history timesteps must be >= 0; pass the state predict returned, "
                             "or episode_start=True to start afresh")
         _set_training(self.policy, False)
-        batch = self._to_torch(Batch(observations, actions, timesteps, mask))
+        batch = self._to_torch(Batch(observations, actions, timesteps, history.mask))
         if context is not None:
             z = self._check_context(context)
         else:
@@ -729,15 +715,6 @@ def _load_optimizer(prefix: str, optimizer: torch.optim.Optimizer,
 
 def _strip(prefix: str, tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
-
-
-def _base_observation_space(space: gym.spaces.Space[Any]) -> gym.spaces.Space[Any]:
-    """The per-step observation space, also for envs wrapped in ``HistoryWrapper``."""
-    if isinstance(space, gym.spaces.Dict) and set(HISTORY_KEYS) <= set(space.spaces):
-        inner = space.spaces["observation"]
-        assert isinstance(inner, gym.spaces.Box)
-        return gym.spaces.Box(inner.low[-1], inner.high[-1], inner.shape[1:], inner.dtype.type)
-    return space
 
 
 def _as_vec_env(env: Any) -> VecEnv:

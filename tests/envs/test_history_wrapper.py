@@ -76,3 +76,20 @@ def test_works_in_gymnasium_sync_vector_env(trained):
         assert np.array_equal(a_sync, a_dummy)
         obs_sync, *_ = sync.step(a_sync)
         obs_dummy, *_ = dummy.step(a_dummy)
+
+
+def test_the_dict_observation_is_the_context_buffer_s_own_form(trained):
+    from oppo_sb.history import ContextBuffer
+
+    env = HistoryWrapper(gym.make("oppo_sb/PointGoal-v0"), context_len=TINY.context_len)
+    obs, _ = env.reset(seed=0)
+    obs, *_ = env.step(env.action_space.sample())
+    buffer, single = ContextBuffer.from_observation(obs, TINY.context_len, 2, 2)
+    assert single and buffer.lengths.tolist() == [2]
+    for key, value in buffer.as_observation().items():
+        np.testing.assert_array_equal(value, obs[key])
+    gap = {**obs, "mask": np.array([0, 1, 0, 1, 1], np.int8)}
+    with pytest.raises(OPPOError, match="has gaps"):
+        trained.predict(gap)
+    with pytest.raises(OPPOError, match="arrays of numbers"):
+        trained.predict({**obs, "action": "left"})
