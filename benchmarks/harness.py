@@ -77,7 +77,7 @@ def data_stamp(dataset: str) -> dict[str, Any]:
     halfcheetah episode always lasts 1000 steps), hence the mean return as well."""
     import numpy as np
 
-    from oppo_sb.data import load_minari
+    from oppo_sb.datasets import load_minari
     from oppo_sb.errors import OPPOError
 
     try:
@@ -246,7 +246,7 @@ def _score_row(spec: dict[str, Any], method: str, returns: list[float], wall: fl
 def job_oppo(spec: dict[str, Any]) -> list[dict[str, Any]]:
     from oppo_sb import OPPOConfig
     from oppo_sb.analysis import context_use, plot_z_space, z_space
-    from oppo_sb.data import as_trajectory_dataset
+    from oppo_sb.datasets import as_trajectory_dataset
     from oppo_sb.envs.evaluation import evaluate_episodes, evaluate_returns
 
     data = as_trajectory_dataset(f"minari:{spec['dataset']}")
@@ -341,8 +341,7 @@ def train_resumably(spec: dict[str, Any], data: Any, prefs: Any, config: Any,
 
 
 def job_d3rlpy(spec: dict[str, Any]) -> list[dict[str, Any]]:
-    from oppo_sb.data import load_minari, minari_ref_scores
-    from oppo_sb.datasets import resolve_dataset_id
+    from oppo_sb.datasets import load_minari, minari_ref_scores, resolve_dataset_id
 
     if not D3RLPY_PYTHON.exists():
         raise SystemExit("d3rlpy's environment is missing; create it with "
@@ -373,21 +372,18 @@ def job_d3rlpy(spec: dict[str, Any]) -> list[dict[str, Any]]:
 
 def relabelled(spec: dict[str, Any], dataset_id: str) -> tuple[str, dict[str, Any]]:
     """Fit the Bradley-Terry model on this run's labels and relabel the dataset (cached)."""
-    import minari
-
-    from oppo_sb.data import as_trajectory_dataset
+    from oppo_sb.datasets import as_trajectory_dataset, delete_local, local_ids
     from oppo_sb.reward import RewardModel, relabelled_id
 
     target = relabelled_id(dataset_id, f"rpsi-{label_tag(spec)}")
     model_file = RUNS / slug(spec["dataset"]) / f"reward-{label_tag(spec)}.zip"
-    if target in minari.list_local_datasets() and model_file.exists():
+    if target in local_ids() and model_file.exists():
         return target, {"reward_model": RewardModel.load(model_file, device="cpu").metrics}
     data = as_trajectory_dataset(f"minari:{dataset_id}")
     prefs = preferences_for(spec, data)
     model = RewardModel.for_dataset(data, seed=spec["seed"], device="cpu")
     metrics = model.fit(data, prefs, steps=REWARD_MODEL_STEPS)
-    if target in minari.list_local_datasets():
-        minari.delete_dataset(target)
+    delete_local(target)
     model.relabel(dataset_id, target)
     model.save(model_file)
     return target, {"reward_model": metrics}
@@ -469,7 +465,7 @@ def command_context_use(args: argparse.Namespace) -> None:
 
     from oppo_sb import OPPO
     from oppo_sb.analysis import context_use
-    from oppo_sb.data import as_trajectory_dataset
+    from oppo_sb.datasets import as_trajectory_dataset
 
     torch.set_num_threads(args.threads)
     rows = load_results()

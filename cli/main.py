@@ -159,7 +159,7 @@ def _load_config(path: Path | None, overrides: dict[str, Any],
 
 # --------------------------------------------------------------------------------- helpers
 def _dataset(spec: str) -> Any:
-    from oppo_sb.data import as_trajectory_dataset
+    from oppo_sb.datasets import as_trajectory_dataset
 
     return as_trajectory_dataset(spec)
 
@@ -445,8 +445,8 @@ def relabel(
 ) -> None:
     """Two-step baseline: learn a Bradley-Terry reward from preferences and write a copy of
     the dataset whose rewards are the learned ones, for any offline RL library."""
-    from oppo_sb.data import TrajectoryDataset, load_minari
-    from oppo_sb.envs.recording import check_new_id
+    from oppo_sb.data import TrajectoryDataset
+    from oppo_sb.datasets import check_new_id, load_minari
     from oppo_sb.reward import SCALINGS, RewardModel, relabelled_id
 
     if (preferences is None) == (reward_model is None):
@@ -499,15 +499,12 @@ BUDGET = Budget()
 @friendly
 def datasets_list() -> None:
     """Show local Minari datasets: id, episodes, steps, return range."""
-    import minari
+    from oppo_sb.datasets import local_ids, local_summary
 
     table = Table("id", "episodes", "steps", "return min", "return max")
-    for dataset_id in sorted(minari.list_local_datasets()):
-        dataset = minari.load_dataset(dataset_id)
-        returns = [float(np.sum(e["rewards"])) for e in
-                   dataset.storage.get_episodes(range(dataset.total_episodes))]
-        table.add_row(dataset_id, str(dataset.total_episodes), str(dataset.total_steps),
-                      f"{min(returns):.1f}", f"{max(returns):.1f}")
+    for dataset_id in local_ids():
+        episodes, steps, low, high = local_summary(dataset_id)
+        table.add_row(dataset_id, str(episodes), str(steps), f"{low:.1f}", f"{high:.1f}")
     console.print(table)
 
 

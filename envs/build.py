@@ -28,8 +28,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from oppo_sb.datasets import TASKS, Task, local_id
-from oppo_sb.envs.recording import check_new_id, write_minari
+from oppo_sb.datasets import TASKS, Task, check_new_id, local_id, write_minari
 from oppo_sb.errors import OPPOError
 
 ALGORITHMS = ("ppo", "sac")

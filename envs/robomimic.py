@@ -19,8 +19,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from oppo_sb.datasets import write_minari
 from oppo_sb.envs.manipulation import OBS_KEYS, OBS_SIZES, TASKS
-from oppo_sb.envs.recording import write_minari
 from oppo_sb.errors import OPPOError
 
 ENV_NAMES = {robosuite_name: ours for ours, robosuite_name in TASKS.items()}

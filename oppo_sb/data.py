@@ -1,4 +1,4 @@
-"""Trajectory data: episodes from Minari or arrays, window and segment sampling.
+"""Trajectory data: episodes as arrays, window and segment sampling (Minari: oppo_sb.datasets).
 
 Episodes are stored concatenated (one array per field plus offsets) so a 1M-step dataset
 costs only its raw size. Rewards are kept for scripted teachers and evaluation; nothing in
@@ -7,7 +7,6 @@ training reads them.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -107,28 +106,10 @@ class TrajectoryDataset:
 
     @classmethod
     def from_minari(cls, dataset: Any) -> TrajectoryDataset:
-        """Read a ``minari.MinariDataset``; its T+1 observations are aligned as ``obs[:-1]``."""
-        obs_space, act_space = dataset.observation_space, dataset.action_space
-        if not isinstance(act_space, gym.spaces.Box) or len(act_space.shape) != 1:
-            raise OPPOError(f"OPPO needs continuous actions (a 1-D Box), the dataset has "
-                            f"{act_space}; discrete or structured actions are not supported")
-        if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
-            raise OPPOError(f"OPPO needs flat Box observations, the dataset has {obs_space}; "
-                            "record it through gymnasium.wrappers.FlattenObservation")
-        observations, actions, rewards, ids = [], [], [], []
-        try:
-            for episode in dataset.iterate_episodes():
-                observations.append(np.asarray(episode.observations)[:-1])
-                actions.append(np.asarray(episode.actions))
-                rewards.append(np.asarray(episode.rewards))
-                ids.append(int(episode.id))
-        except (OSError, KeyError, ValueError) as exc:  # h5py reports damage as these
-            raise OPPOError(f"dataset {dataset.id!r} cannot be read ({type(exc).__name__}: "
-                            f"{str(exc).splitlines()[0][:80]}); its files are damaged: delete "
-                            "and rebuild or re-download it") from None
-        return cls(observations, actions, rewards, ids, dataset_id=dataset.id,
-                   observation_space=obs_space, action_space=act_space,
-                   env_spec=minari_env_spec(dataset), ref_scores=minari_ref_scores(dataset))
+        """Read a ``minari.MinariDataset`` (see :func:`oppo_sb.datasets.read_minari`)."""
+        from oppo_sb.datasets import read_minari
+
+        return read_minari(dataset)
 
     @property
     def num_episodes(self) -> int:
@@ -232,61 +213,3 @@ class TrajectoryDataset:
         cumulative = np.concatenate([[0.0], np.cumsum(self.rewards, dtype=np.float64)])
         first = self.offsets[positions] + starts
         return cumulative[first + lengths] - cumulative[first]
-
-
-def minari_env_spec(dataset: Any) -> Any:
-    """The EnvSpec a MinariDataset recorded, or None when it recorded none."""
-    try:
-        return dataset.env_spec
-    except Exception:  # a dataset without a recorded environment
-        return None
-
-
-def minari_ref_scores(dataset: Any) -> tuple[float, float] | None:
-    """A MinariDataset's (ref_min_score, ref_max_score), or None unless both are set."""
-    meta = dataset.storage.metadata
-    refs = (meta.get("ref_min_score"), meta.get("ref_max_score"))
-    return None if None in refs else (float(refs[0]), float(refs[1]))
-
-
-DEFAULT_DATASETS_PATH = os.path.join("~", ".minari", "datasets")
-
-
-def load_minari(spec: str) -> Any:
-    """Load a Minari dataset by id (``minari:`` prefix optional): local store first, then
-    Minari's own download. Raises one clear line when neither works."""
-    import minari
-
-    from oppo_sb.datasets import resolve_dataset_id
-
-    dataset_id = resolve_dataset_id(spec)
-    local = {d for d in minari.list_local_datasets()}
-    root = os.environ.get("MINARI_DATASETS_PATH", DEFAULT_DATASETS_PATH)
-    if dataset_id in local:
-        try:
-            return minari.load_dataset(dataset_id)
-        except Exception as exc:  # h5py, JSON or Minari's own errors for damaged files
-            raise OPPOError(f"local dataset {dataset_id!r} in {root} cannot be read "
-                            f"({type(exc).__name__}); its files are damaged: delete that folder "
-                            "and rebuild or re-download it") from None
-    try:
-        return minari.load_dataset(dataset_id, download=True)
-    except Exception as exc:  # network down, unknown remote id, server error
-        reason = ("Minari's remote support is not installed" if isinstance(exc, ImportError)
-                  else "no such remote dataset, or no network")
-        raise OPPOError(
-            f"dataset {dataset_id!r} is not in the local Minari store ({root}) and could not "
-            f"be downloaded ({reason}); build it locally with 'oppo-sb datasets build', "
-            "check the id with 'oppo-sb datasets list', or set MINARI_DATASETS_PATH") from None
-
-
-def as_trajectory_dataset(dataset: Any) -> TrajectoryDataset:
-    """Accept a TrajectoryDataset, a MinariDataset or a dataset id string."""
-    if isinstance(dataset, TrajectoryDataset):
-        return dataset
-    if isinstance(dataset, (str, os.PathLike)):
-        return TrajectoryDataset.from_minari(load_minari(str(dataset)))
-    if hasattr(dataset, "iterate_episodes"):
-        return TrajectoryDataset.from_minari(dataset)
-    raise OPPOError(f"cannot read a dataset from {type(dataset).__name__}; pass a "
-                    "minari.MinariDataset, a Minari id string or a TrajectoryDataset")

@@ -1,10 +1,20 @@
-"""Dataset ids, parsed in one place: ``minari:<full id>`` and short aliases."""
+"""The Minari boundary: dataset ids and aliases, reading, environment specs, reference
+scores, writing and new-id checks. Nothing else in oppo-sb calls Minari."""
 
 from __future__ import annotations
 
+import os
 import re
+import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
+import gymnasium as gym
+import numpy as np
+from gymnasium.envs.registration import EnvSpec
+
+from oppo_sb.data import TrajectoryDataset
 from oppo_sb.errors import OPPOError
 
 LOCAL_NAMESPACE = "oppo-sb"
@@ -83,3 +93,171 @@ def normalized_score(raw: float, ref_scores: tuple[float, float] | None) -> floa
         return None
     low, high = ref_scores
     return 100 * (raw - low) / (high - low)
+
+
+# ------------------------------------------------------------------------------- reading
+def minari_env_spec(dataset: Any) -> Any:
+    """The EnvSpec a MinariDataset recorded, or None when it recorded none."""
+    try:
+        return dataset.env_spec
+    except Exception:  # a dataset without a recorded environment
+        return None
+
+
+def minari_ref_scores(dataset: Any) -> tuple[float, float] | None:
+    """A MinariDataset's (ref_min_score, ref_max_score), or None unless both are set."""
+    meta = dataset.storage.metadata
+    refs = (meta.get("ref_min_score"), meta.get("ref_max_score"))
+    return None if None in refs else (float(refs[0]), float(refs[1]))
+
+
+DEFAULT_DATASETS_PATH = os.path.join("~", ".minari", "datasets")
+
+
+def load_minari(spec: str) -> Any:
+    """Load a Minari dataset by id (``minari:`` prefix optional): local store first, then
+    Minari's own download. Raises one clear line when neither works."""
+    import minari
+
+    dataset_id = resolve_dataset_id(spec)
+    local = {d for d in minari.list_local_datasets()}
+    root = os.environ.get("MINARI_DATASETS_PATH", DEFAULT_DATASETS_PATH)
+    if dataset_id in local:
+        try:
+            return minari.load_dataset(dataset_id)
+        except Exception as exc:  # h5py, JSON or Minari's own errors for damaged files
+            raise OPPOError(f"local dataset {dataset_id!r} in {root} cannot be read "
+                            f"({type(exc).__name__}); its files are damaged: delete that folder "
+                            "and rebuild or re-download it") from None
+    try:
+        return minari.load_dataset(dataset_id, download=True)
+    except Exception as exc:  # network down, unknown remote id, server error
+        reason = ("Minari's remote support is not installed" if isinstance(exc, ImportError)
+                  else "no such remote dataset, or no network")
+        raise OPPOError(
+            f"dataset {dataset_id!r} is not in the local Minari store ({root}) and could not "
+            f"be downloaded ({reason}); build it locally with 'oppo-sb datasets build', "
+            "check the id with 'oppo-sb datasets list', or set MINARI_DATASETS_PATH") from None
+
+
+def as_trajectory_dataset(dataset: Any) -> TrajectoryDataset:
+    """Accept a TrajectoryDataset, a MinariDataset or a dataset id string."""
+    if isinstance(dataset, TrajectoryDataset):
+        return dataset
+    if isinstance(dataset, (str, os.PathLike)):
+        return read_minari(load_minari(str(dataset)))
+    if hasattr(dataset, "iterate_episodes"):
+        return read_minari(dataset)
+    raise OPPOError(f"cannot read a dataset from {type(dataset).__name__}; pass a "
+                    "minari.MinariDataset, a Minari id string or a TrajectoryDataset")
+
+
+def read_minari(dataset: Any) -> TrajectoryDataset:
+    """Read a ``minari.MinariDataset``; its T+1 observations are aligned as ``obs[:-1]``."""
+    obs_space, act_space = dataset.observation_space, dataset.action_space
+    if not isinstance(act_space, gym.spaces.Box) or len(act_space.shape) != 1:
+        raise OPPOError(f"OPPO needs continuous actions (a 1-D Box), the dataset has "
+                        f"{act_space}; discrete or structured actions are not supported")
+    if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
+        raise OPPOError(f"OPPO needs flat Box observations, the dataset has {obs_space}; "
+                        "record it through gymnasium.wrappers.FlattenObservation")
+    observations, actions, rewards, ids = [], [], [], []
+    try:
+        for episode in dataset.iterate_episodes():
+            observations.append(np.asarray(episode.observations)[:-1])
+            actions.append(np.asarray(episode.actions))
+            rewards.append(np.asarray(episode.rewards))
+            ids.append(int(episode.id))
+    except (OSError, KeyError, ValueError) as exc:  # h5py reports damage as these
+        raise OPPOError(f"dataset {dataset.id!r} cannot be read ({type(exc).__name__}: "
+                        f"{str(exc).splitlines()[0][:80]}); its files are damaged: delete "
+                        "and rebuild or re-download it") from None
+    return TrajectoryDataset(observations, actions, rewards, ids, dataset_id=dataset.id,
+               observation_space=obs_space, action_space=act_space,
+               env_spec=minari_env_spec(dataset), ref_scores=minari_ref_scores(dataset))
+
+
+# ------------------------------------------------------------------------------- writing
+class _Described(gym.Env[np.ndarray, np.ndarray]):
+    """Stands in for an env Minari should record but not build (its spec and spaces)."""
+
+    def __init__(self, spec: EnvSpec, observation_space: gym.spaces.Space[Any],
+                 action_space: gym.spaces.Space[Any]) -> None:
+        self.spec = spec
+        self.observation_space = observation_space
+        self.action_space = action_space
+
+
+def local_ids() -> list[str]:
+    """Ids in the local Minari store, sorted."""
+    import minari
+
+    return sorted(minari.list_local_datasets())
+
+
+def local_summary(dataset_id: str) -> tuple[int, int, float, float]:
+    """(episodes, steps, lowest return, highest return) of a local dataset."""
+    dataset = load_minari(dataset_id)
+    returns = [float(np.sum(e["rewards"])) for e in
+               dataset.storage.get_episodes(range(dataset.total_episodes))]
+    return dataset.total_episodes, dataset.total_steps, min(returns), max(returns)
+
+
+def delete_local(dataset_id: str) -> None:
+    """Remove a local dataset if it exists."""
+    import minari
+
+    if dataset_id in minari.list_local_datasets():
+        minari.delete_dataset(dataset_id)
+
+
+def check_new_id(*dataset_ids: str) -> None:
+    """Refuse ids the local Minari store already holds (call it before costly work)."""
+    import minari
+
+    taken = [i for i in dataset_ids if i in minari.list_local_datasets()]
+    if taken:
+        names = ", ".join(repr(i) for i in taken)
+        raise OPPOError(f"dataset {names} already exists locally; delete it with "
+                        f"'minari delete {' '.join(taken)}' or choose another id")
+
+
+def write_minari(dataset_id: str, observations: Sequence[np.ndarray],
+                 actions: Sequence[np.ndarray], rewards: Sequence[np.ndarray],
+                 env: Any, terminations: Sequence[np.ndarray] | None = None,
+                 spaces: tuple[gym.spaces.Space[Any], gym.spaces.Space[Any]] | None = None,
+                 **metadata: Any) -> Any:
+    """Store episodes as a local Minari dataset and return it.
+
+    :param observations: per episode (T+1, S), the reset observation first (Minari's layout)
+    :param actions: per episode (T, A)
+    :param rewards: per episode (T,)
+    :param env: env id, ``EnvSpec`` or env (recorded so ``recover_environment`` works)
+    :param terminations: per episode (T,) bool; default: never terminated, truncated at the end
+    :param spaces: (observation, action) spaces; given with an env id, the env is recorded
+        by its registered spec without being built (its dependencies may be absent)
+    :param metadata: passed to ``minari.create_dataset_from_buffers`` (ref scores, author...)
+    """
+    import minari
+    from minari.data_collector.episode_buffer import EpisodeBuffer
+
+    check_new_id(dataset_id)
+    buffers = []
+    for k, (obs, act, rew) in enumerate(zip(observations, actions, rewards, strict=True)):
+        steps = len(act)
+        if len(obs) != steps + 1 or len(rew) != steps:
+            raise OPPOError(f"episode {k}: need T+1 observations and T rewards for T actions")
+        term = np.zeros(steps, bool) if terminations is None else np.asarray(terminations[k])
+        trunc = np.zeros(steps, bool)
+        if not term[-1]:
+            trunc[-1] = True
+        buffers.append(EpisodeBuffer(
+            id=k, observations=np.asarray(obs, np.float32), actions=np.asarray(act, np.float32),
+            rewards=np.asarray(rew, np.float64).tolist(), terminations=term.tolist(),
+            truncations=trunc.tolist()))
+    if spaces is not None and isinstance(env, (str, EnvSpec)):
+        env = _Described(gym.spec(env) if isinstance(env, str) else env, *spaces)
+    with warnings.catch_warnings():
+        # Minari recommends author, permalink and eval env; their absence is not an error.
+        warnings.filterwarnings("ignore", message=".* is set to None", category=UserWarning)
+        return minari.create_dataset_from_buffers(dataset_id, buffers, env=env, **metadata)

@@ -31,7 +31,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from oppo_sb import __version__
 from oppo_sb.config import OPPOConfig
-from oppo_sb.data import Batch, TrajectoryDataset, as_trajectory_dataset
+from oppo_sb.data import Batch, TrajectoryDataset
+from oppo_sb.datasets import as_trajectory_dataset
 from oppo_sb.device import autocast, resolve_device, resolve_precision
 from oppo_sb.errors import OPPOError
 from oppo_sb.history import ContextBuffer

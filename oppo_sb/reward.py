@@ -19,12 +19,13 @@ import torch
 from torch import nn
 
 from oppo_sb import __version__
-from oppo_sb.data import (
-    TrajectoryDataset,
+from oppo_sb.data import TrajectoryDataset
+from oppo_sb.datasets import (
     as_trajectory_dataset,
     load_minari,
     minari_env_spec,
     minari_ref_scores,
+    write_minari,
 )
 from oppo_sb.device import resolve_device
 from oppo_sb.errors import OPPOError
@@ -172,7 +173,6 @@ class RewardModel:
             matters: with negative rewards an agent learns to end episodes early, so the
             default keeps every reward non-negative.
         """
-        from oppo_sb.envs.recording import write_minari
 
         if scale not in SCALINGS:
             raise OPPOError(f"unknown scale {scale!r}; choose one of {', '.join(SCALINGS)}")
@@ -194,7 +194,8 @@ class RewardModel:
             rewards = [(r - mean) / std for r in rewards]
         meta = source.storage.metadata
         scores = minari_ref_scores(source)
-        refs = {} if scores is None else {"ref_min_score": scores[0], "ref_max_score": scores[1]}
+        refs: dict[str, Any] = {} if scores is None else {
+            "ref_min_score": scores[0], "ref_max_score": scores[1]}
         return write_minari(
             output_id, [np.asarray(e.observations) for e in episodes],
             [np.asarray(e.actions) for e in episodes], rewards, env=minari_env_spec(source),

@@ -2,8 +2,7 @@ import numpy as np
 import pytest
 
 from oppo_sb import OPPOError, TrajectoryDataset
-from oppo_sb.data import as_trajectory_dataset, load_minari
-from oppo_sb.envs.recording import write_minari
+from oppo_sb.datasets import as_trajectory_dataset, load_minari, write_minari
 from oppo_sb.envs.toy import behaviour_episodes
 
 

@@ -6,9 +6,8 @@ import numpy as np
 import pytest
 
 from oppo_sb import OPPO, OPPOError, scripted_preferences
-from oppo_sb.data import as_trajectory_dataset
+from oppo_sb.datasets import as_trajectory_dataset, write_minari
 from oppo_sb.envs import toy_dataset
-from oppo_sb.envs.recording import write_minari
 from oppo_sb.envs.toy import behaviour_episodes
 from oppo_sb.reward import RewardModel, relabelled_id
 

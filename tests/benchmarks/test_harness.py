@@ -58,7 +58,7 @@ def test_each_results_file_keeps_its_own_figures(tmp_path):
 
 
 def test_a_dataset_stamp_counts_and_averages_its_episodes(monkeypatch):
-    import oppo_sb.data
+    import oppo_sb.datasets
 
     class Episode:
         def __init__(self, rewards):
@@ -70,7 +70,7 @@ def test_a_dataset_stamp_counts_and_averages_its_episodes(monkeypatch):
         def iterate_episodes(self):
             return iter([Episode([1.0, 2.0]), Episode([3.0, 4.0, 5.04])])
 
-    monkeypatch.setattr(oppo_sb.data, "load_minari", lambda spec: Data())
+    monkeypatch.setattr(oppo_sb.datasets, "load_minari", lambda spec: Data())
     assert harness.data_stamp("x") == {"episodes": 2, "steps": 5, "return_mean": 7.5}
 
 
@@ -187,11 +187,11 @@ def test_context_use_backfill_adds_the_field_from_saved_models(tmp_path, monkeyp
                                                                trained, dataset):
     import argparse
 
-    import oppo_sb.data
+    import oppo_sb.datasets
 
     monkeypatch.setattr(harness, "RESULTS", tmp_path / "r.jsonl")
     monkeypatch.setattr(harness, "RUNS", tmp_path / "runs")
-    monkeypatch.setattr(oppo_sb.data, "as_trajectory_dataset", lambda spec: dataset)
+    monkeypatch.setattr(oppo_sb.datasets, "as_trajectory_dataset", lambda spec: dataset)
     old, done, other = _row("oppo", 0, 50.0), {**_row("oppo", 1, 40.0), "context_use": {}}, \
         _row("bc", 0, 30.0)
     missing = _row("oppo", 2, 45.0)  # its model is gone: left as it is

@@ -11,7 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from oppo_sb.cli.main import app
-from oppo_sb.envs.recording import write_minari
+from oppo_sb.datasets import write_minari
 from oppo_sb.envs.toy import behaviour_episodes
 
 runner = CliRunner()

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from oppo_sb import OPPOError
-from oppo_sb.data import as_trajectory_dataset
+from oppo_sb.datasets import as_trajectory_dataset
 from oppo_sb.envs.manipulation import OBS_KEYS
 from oppo_sb.envs.robomimic import import_robomimic
 
