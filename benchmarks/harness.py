@@ -155,9 +155,9 @@ def append_results(rows: list[dict[str, Any]], path: Path | None = None) -> None
 
 def write_atomically(path: Path, text: str) -> None:
     """Write beside ``path``, then rename into place: a reader sees the old or the new file."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    from oppo_sb.save_util import atomic_bytes
+
+    atomic_bytes(path, text.encode())
 
 
 def invocation() -> str:

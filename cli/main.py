@@ -361,7 +361,8 @@ def label(
     dataset: str = typer.Argument(..., help="Minari id (minari:<id> or alias)."),
     output: Path = typer.Option(..., "--output", "-o", help="Folder (or .zip) to write."),
     queries: int = typer.Option(1000, help="Number of labelled pairs."),
-    segment_len: int = typer.Option(20, help="Steps per segment."),
+    segment_len: int = typer.Option(None, help="Steps per segment (default: OPPOConfig's "
+                                    "context_len K, as train uses)."),
     tie_threshold: float = typer.Option(0.0, help="Return gap at or below which a pair is a "
                                         "tie (y = 0.5)."),
     mistake_rate: float = typer.Option(0.0, help="Probability of flipping a label."),
@@ -374,6 +375,7 @@ def label(
     """Label segment pairs with a scripted teacher (true returns) as an oppo-prefs set."""
     from oppo_sb.preferences import scripted_preferences
 
+    segment_len = OPPOConfig().context_len if segment_len is None else segment_len
     _check_counts(("--queries", queries, 1), ("--segment-len", segment_len, 1),
                   ("--seed", seed, 0), ("--horizon", 1 if horizon is None else horizon, 1))
     _prefs_output(output)
@@ -654,22 +656,24 @@ def inspect_model(
 
 def main() -> None:
     """Entry point of the ``oppo-sb`` script: usage errors too end in one line and exit 2."""
-    from typer._click.exceptions import ClickException, NoArgsIsHelpError
+    from typer.exceptions import TyperException
 
     try:
         code = app(prog_name="oppo-sb", standalone_mode=False)
-    except NoArgsIsHelpError as exc:
-        typer.echo(exc.ctx.get_help() if exc.ctx else str(exc))
-        code = 0
-    except ClickException as exc:
+    except TyperException as exc:  # usage errors; a bare group or command asks for its help
+        ctx = getattr(exc, "ctx", None)
+        if type(exc).__name__ == "NoArgsIsHelpError" and ctx is not None:
+            typer.echo(ctx.get_help())
+            sys.exit(0)
         commands = {c.name or (c.callback.__name__ if c.callback else "")
                     for c in app.registered_commands}
         commands |= {g.name for g in app.registered_groups if g.name}
         words = [a for a in sys.argv[1:] if not a.startswith("-")]
         hint = f"see 'oppo-sb {words[0]} --help'" if words and words[0] in commands \
             else "see 'oppo-sb --help'"
-        typer.echo(f"error: {exc.format_message()} ({hint})", err=True)
-        code = exc.exit_code
+        message = exc.format_message() if hasattr(exc, "format_message") else str(exc)
+        typer.echo(f"error: {message} ({hint})", err=True)
+        sys.exit(getattr(exc, "exit_code", 2))
     sys.exit(code if isinstance(code, int) else 0)
 
 

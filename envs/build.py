@@ -30,6 +30,7 @@ import numpy as np
 
 from oppo_sb.datasets import TASKS, Task, check_new_id, local_id, write_minari
 from oppo_sb.errors import OPPOError
+from oppo_sb.save_util import atomic_bytes, read_json
 
 ALGORITHMS = ("ppo", "sac")
 RECORDING_ENVS = 32
@@ -91,10 +92,10 @@ class BuildState:
     medium_reached: bool = False
     evaluations: list[tuple[int, float]] = field(default_factory=list)
     algorithm: str = "sac"
-    """The learner that wrote the checkpoint (checkpoints without the field are SAC's)."""
+    """The learner that wrote the checkpoint."""
     checkpoint: str = ""
-    """The workdir's sub-folder holding this state's agent and episodes ("" for builds
-    that wrote them into the workdir itself)."""
+    """The workdir's sub-folder holding this state's agent and episodes ("" before the
+    first checkpoint)."""
 
 
 class EpisodeRecorder(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray]):
@@ -279,10 +280,14 @@ class Builder:
         path = self.workdir / "state.json"
         if not path.exists():
             return BuildState(algorithm=self.algorithm)
-        raw = json.loads(path.read_text())
-        return BuildState(raw["trained_steps"], raw["medium_reached"],
-                          [(int(t), float(r)) for t, r in raw["evaluations"]],
-                          raw.get("algorithm", "sac"), raw.get("checkpoint", ""))
+        raw = read_json(path.read_bytes(), str(path))
+        try:
+            return BuildState(int(raw["trained_steps"]), bool(raw["medium_reached"]),
+                              [(int(t), float(r)) for t, r in raw["evaluations"]],
+                              str(raw["algorithm"]), str(raw["checkpoint"]))
+        except (KeyError, TypeError, ValueError):
+            raise OPPOError(f"{path} is not a build state of this oppo-sb; delete "
+                            f"{self.workdir} to start the build afresh") from None
 
     def _checkpoint(self, agent: Any, state: BuildState,
                     episodes: Sequence[dict[str, np.ndarray]]) -> None:
@@ -305,15 +310,10 @@ class Builder:
             agent.save_replay_buffer(files / "replay_buffer.pkl")
         _save_episodes(files / "replay_episodes.npz", episodes)
         state.checkpoint = name
-        tmp = self.workdir / "state.tmp.json"
-        tmp.write_text(json.dumps(asdict(state)))
-        os.replace(tmp, self.workdir / "state.json")
+        atomic_bytes(self.workdir / "state.json", json.dumps(asdict(state)).encode())
         for old in self.workdir.glob("checkpoint-*"):
             if old.name != name:
                 shutil.rmtree(old, ignore_errors=True)
-        for legacy in ("behaviour.zip", "normalisation.npz", "replay_buffer.pkl",
-                       "replay_episodes.npz"):  # an older build's files in the workdir itself
-            (self.workdir / legacy).unlink(missing_ok=True)
 
     def _policy(self, agent: Any, deterministic: bool) -> Callable[[np.ndarray], np.ndarray]:
         """Raw observations in, actions out (normalised first where the agent trained so)."""

@@ -46,7 +46,7 @@ TASKS: dict[str, Task] = {
     # (uniform random and goal-seeking behaviour, see oppo_sb.envs.toy).
     "pointgoal": Task("pointgoal", "oppo_sb/PointGoal-v0", -38.0, -9.0),
 }
-KINDS = ("random", "medium", "medium-replay", "medium-expert", "expert")
+DATASET_KINDS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 
 
 def local_id(task: str, kind: str, version: int = 0) -> str:
@@ -57,7 +57,7 @@ def local_id(task: str, kind: str, version: int = 0) -> str:
 def parse_alias(alias: str) -> tuple[Task, str] | None:
     """``hopper-medium-replay`` -> (hopper task, "medium-replay"); None if not an alias."""
     match = _ALIAS_RE.match(alias)
-    if not match or match["task"] not in TASKS or match["kind"] not in KINDS:
+    if not match or match["task"] not in TASKS or match["kind"] not in DATASET_KINDS:
         return None
     return TASKS[match["task"]], match["kind"]
 
@@ -81,7 +81,7 @@ def resolve_dataset_id(spec: str) -> str:
         return text
     if _ALIAS_RE.match(text) and "-v" not in text:
         raise OPPOError(f"unknown dataset alias {text!r}; aliases are <task>-<kind> with task "
-                        f"in {', '.join(TASKS)} and kind in {', '.join(KINDS)}, or give a "
+                        f"in {', '.join(TASKS)} and kind in {', '.join(DATASET_KINDS)}, or give a "
                         "full Minari id such as mujoco/hopper/medium-v0")
     raise OPPOError(f"malformed dataset id {text!r}; Minari ids look like "
                     "namespace/name-v0 (e.g. mujoco/hopper/medium-v0)")

@@ -28,7 +28,9 @@ def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
     return x * keep.to(x.dtype).mul_(32768 / (32768 - threshold))
 
 
-class Dropout(nn.Module):
+class BitDropout(nn.Module):
+    """The :func:`dropout` above as a module (torch's ``nn.Dropout`` draws a float per element)."""
+
     def __init__(self, p: float) -> None:
         super().__init__()
         self.p = p
@@ -44,7 +46,7 @@ class SelfAttention(nn.Module):
         self.qkv = nn.Linear(dim, 3 * dim)
         self.proj = nn.Linear(dim, dim)
         self.dropout = dropout
-        self.resid_dropout = Dropout(dropout)
+        self.resid_dropout = BitDropout(dropout)
 
     def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None, causal: bool,
                 query: int | None = None) -> torch.Tensor:
@@ -89,7 +91,7 @@ class Block(nn.Module):
             nn.Linear(dim, ffn_mult * dim),
             nn.ReLU() if activation == "relu" else nn.GELU(),
             nn.Linear(ffn_mult * dim, dim),
-            Dropout(dropout),
+            BitDropout(dropout),
         )
 
     def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None, causal: bool,
@@ -139,7 +141,7 @@ class _Embedder(nn.Module):
         self.action = nn.Linear(act_dim, cfg.embed_dim)
         self.timestep = nn.Embedding(cfg.max_timestep, cfg.embed_dim)
         self.ln = nn.LayerNorm(cfg.embed_dim)
-        self.drop = Dropout(cfg.dropout)
+        self.drop = BitDropout(cfg.dropout)
 
 
 def _interleave(*tokens: torch.Tensor) -> torch.Tensor:

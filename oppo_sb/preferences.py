@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from oppo_sb.config import OPPOConfig
 from oppo_sb.data import Batch, TrajectoryDataset
 from oppo_sb.errors import OPPOError
 from oppo_sb.save_util import atomic_folder, atomic_zip, read_json
@@ -355,12 +356,13 @@ def _read_parquet(data: bytes) -> dict[str, np.ndarray]:
 
 
 def scripted_preferences(dataset: TrajectoryDataset, num_queries: int = 500,
-                         segment_len: int = 20, tie_threshold: float = 0.0,
+                         segment_len: int | None = None, tie_threshold: float = 0.0,
                          mistake_rate: float = 0.0, gamma: float = 1.0,
                          seed: int = 0, horizon: int | None = None) -> PreferenceSet:
     """Label ``num_queries`` random segment pairs by their true (discounted) return.
 
-    :param segment_len: steps per segment; episodes shorter than this are never sampled
+    :param segment_len: steps per segment (default: OPPOConfig's context_len K, as ``train``
+        uses); episodes shorter than this are never sampled
     :param tie_threshold: returns closer than this (absolute) are a tie, y = 0.5
     :param mistake_rate: probability of flipping a non-tie label (BPref's mistake teacher)
     :param gamma: discount of rewards within a segment (1 = plain sum)
@@ -369,6 +371,8 @@ def scripted_preferences(dataset: TrajectoryDataset, num_queries: int = 500,
         windows, which rewards staying alive); default ``segment_len``, the segment's own
         return
     """
+    if segment_len is None:
+        segment_len = OPPOConfig().context_len
     for name, count in (("num_queries", num_queries), ("segment_len", segment_len),
                         ("seed", seed)):
         if isinstance(count, bool) or not isinstance(count, int | np.integer):

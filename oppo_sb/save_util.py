@@ -29,7 +29,7 @@ from oppo_sb.errors import OPPOError
 
 FORMAT_VERSION = 1
 ENTRIES = ("data", "weights.safetensors", "optimizer.safetensors")
-KINDS = {"oppo": "OPPO.load", "reward_model": "RewardModel.load"}
+MODEL_KINDS = {"oppo": "OPPO.load", "reward_model": "RewardModel.load"}
 """What a file holds (the ``kind`` field of ``data``) -> the call that reads it."""
 
 
@@ -83,6 +83,15 @@ def atomic_write(target: Path, write: Callable[[BinaryIO], None]) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return target
+
+
+def atomic_bytes(target: Path, blob: bytes) -> Path:
+    """``blob`` written to ``target`` with :func:`atomic_write`."""
+
+    def write(fh: BinaryIO) -> None:
+        fh.write(blob)
+
+    return atomic_write(target, write)
 
 
 def _umask() -> int:
@@ -179,7 +188,7 @@ def read_model(path: str | os.PathLike[str], kind: str = "oppo"
                         f"version {FORMAT_VERSION}: load it with the oppo-sb that wrote it")
     found = data.get("kind", "oppo")
     if found != kind:
-        reader = KINDS.get(found) if isinstance(found, str) else None
+        reader = MODEL_KINDS.get(found) if isinstance(found, str) else None
         hint = f"; read it with {reader}" if reader else ""
         raise OPPOError(f"{source} holds a {found!r} model, not {kind!r}{hint}")
     try:

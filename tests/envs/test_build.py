@@ -100,22 +100,16 @@ def test_an_interrupted_checkpoint_leaves_the_previous_one_in_use(built, tmp_pat
     assert builder._state().trained_steps == later.trained_steps
 
 
-def test_a_build_that_checkpointed_into_the_workdir_itself_resumes(built, tmp_path):
+def test_a_state_file_of_another_layout_is_refused_in_one_line(built, tmp_path):
     import json
-    import shutil
 
     _, _, _, root = built
     state = json.loads((root / "work" / "state.json").read_text())
-    for f in (root / "work" / state.pop("checkpoint")).iterdir():
-        shutil.copy(f, tmp_path / f.name)  # the layout of builds before checkpoint folders
+    del state["checkpoint"]  # no released version wrote this layout
     (tmp_path / "state.json").write_text(json.dumps(state))
     builder = Builder("pointgoal", TINY_BUDGET, seed=0, workdir=tmp_path)
-    agent, replay, resumed = builder.train_to_medium()
-    assert resumed.trained_steps == agent.num_timesteps == state["trained_steps"]
-    assert len(replay) > 0
-    builder._checkpoint(agent, resumed, replay)  # moves it into a checkpoint folder
-    assert not (tmp_path / "behaviour.zip").exists()
-    assert (tmp_path / builder._state().checkpoint / "behaviour.zip").exists()
+    with pytest.raises(OPPOError, match="is not a build state of this oppo-sb; delete"):
+        builder.train_to_medium()
 
 
 def test_sac_behaviour_policy(tmp_path, monkeypatch):
