@@ -47,7 +47,9 @@ class OPPOConfig:
     z_dim: int = 16
     """Size of the hindsight context z and of z*."""
     alpha: float = 0.1
-    """Weight of the preference (triplet) loss in the encoder/policy step; 0 is OPPO-a."""
+    """Weight of the preference (triplet) loss in the encoder/policy step; 0 is OPPO-a. Our
+    step has one HIM loss over one batch of windows; the public code's step sums the HIM
+    losses of two 64-window batches and adds 0.1 x the triplet loss, which is 0.05 here."""
     beta: float = 0.1
     """Weight of the norm loss (||z|| - 1)^2."""
     margin: float = 1.0
@@ -57,7 +59,12 @@ class OPPOConfig:
     weight_decay: float = 1e-4
     """AdamW weight decay of encoder and policy."""
     warmup_steps: int = 10_000
-    """Linear learning-rate warm-up of encoder and policy, in gradient steps."""
+    """Linear learning-rate warm-up of the policy (and of the encoder, see
+    ``encoder_warmup``), in gradient steps."""
+    encoder_warmup: bool = True
+    """Warm the encoder's learning rate up with the policy's; ``False`` keeps it at
+    ``learning_rate`` from the first step, as the public code does (its scheduler wraps the
+    policy's optimizer only)."""
     grad_clip: float = 0.25
     """Gradient-norm clip, applied to the encoder and to the policy each on its own (as the
     public code does), or to both together with ``clip_per_network=False``."""

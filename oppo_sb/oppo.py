@@ -188,9 +188,11 @@ class OPPO:
             self._torch_rng = torch.get_rng_state()
         self._rng = np.random.default_rng(self.seed)
         # The fused AdamW updates every tensor in one kernel instead of ~10 ops per tensor.
-        self.optimizer = torch.optim.AdamW(
-            [*self.encoder.parameters(), *self.policy.parameters()], lr=cfg.learning_rate,
-            weight_decay=cfg.weight_decay, fused=True)
+        # One parameter group when both networks follow one schedule, else [encoder, policy].
+        groups = [[*self.encoder.parameters(), *self.policy.parameters()]] if cfg.encoder_warmup \
+            else [list(self.encoder.parameters()), list(self.policy.parameters())]
+        self.optimizer = torch.optim.AdamW([{"params": g} for g in groups], lr=cfg.learning_rate,
+                                           weight_decay=cfg.weight_decay, fused=True)
         self.z_optimizer = torch.optim.AdamW([self.z_star], lr=cfg.z_star_lr,
                                              weight_decay=cfg.z_star_weight_decay, fused=True)
 
@@ -313,6 +315,8 @@ class OPPO:
         lr = cfg.learning_rate * min(1.0, (self.num_timesteps + 1) / max(cfg.warmup_steps, 1))
         for group in self.optimizer.param_groups:
             group["lr"] = lr
+        if not cfg.encoder_warmup:  # [encoder, policy]: the encoder at full rate from step 1
+            self.optimizer.param_groups[0]["lr"] = cfg.learning_rate
 
         window = self._to_torch(data.sample_windows(self._rng, cfg.batch_size, cfg.context_len))
         rows = self._rng.integers(0, len(prefs), size=cfg.pref_batch_size)

@@ -185,3 +185,21 @@ def test_each_network_is_clipped_on_its_own(env, dataset, prefs):
     metrics, (encoder, policy) = clipped(False)
     assert (encoder**2 + policy**2) ** 0.5 == pytest.approx(1e-3, rel=1e-3)
     assert min(encoder, policy) < 0.9e-3
+
+
+def test_a_constant_encoder_rate_leaves_only_the_policy_warming_up(env, dataset, prefs,
+                                                                 tmp_path):
+    from oppo_sb import OPPO
+    from tests.conftest import TINY
+
+    model = OPPO(env, config=TINY.replace(encoder_warmup=False, warmup_steps=10), seed=0)
+    model.learn(dataset, prefs, total_steps=2, log_interval=0)
+    encoder, policy = model.optimizer.param_groups
+    assert encoder["lr"] == TINY.learning_rate and policy["lr"] == TINY.learning_rate * 2 / 10
+    assert {id(p) for p in encoder["params"]} == {id(p) for p in model.encoder.parameters()}
+    model.save(tmp_path / "m.zip")
+    again = OPPO.load(tmp_path / "m.zip").learn(dataset, prefs, 1, log_interval=0,
+                                                reset_num_timesteps=False)
+    model.learn(dataset, prefs, 1, log_interval=0, reset_num_timesteps=False)
+    for a, b in zip(model.policy.parameters(), again.policy.parameters(), strict=True):
+        assert torch.equal(a, b)
