@@ -39,14 +39,26 @@ from oppo_sb.history import ContextBuffer
 from oppo_sb.nets import ContextPolicy, HindsightEncoder
 from oppo_sb.preferences import PreferenceSet, as_preference_set
 from oppo_sb.save_util import (
-    ModelData,
-    box_to_json,
+    Field,
+    apply_fields,
     check_finite,
+    dump_fields,
     model_path,
+    read_fields,
     read_model,
     write_model,
 )
 
+FILE_FIELDS = (
+    Field("config", "config"), Field("observation_space", "box"),
+    Field("action_space", "box"), Field("seed", "seed"),
+    Field("state_mean", "numbers", size="observation_space"),
+    Field("state_std", "positive", size="observation_space"),
+    Field("stats_fitted", "flag", "_stats_fitted"), Field("num_timesteps", "integer"),
+    Field("dataset_id", "text"), Field("env_id", "text"), Field("ref_scores", "pair"),
+    Field("rng_state", "rng", "_rng"), Field("trained_precision", "precision"))
+"""What a model file's ``data`` holds besides its format version (save and load use it)."""
+CONSTRUCTOR_FIELDS = ("config", "observation_space", "action_space", "seed")
 PENDING_CALLS = 8
 """Stateless predict calls whose state may still come back as an explicit-state loop's."""
 HELD_OUT_EVAL_PAIRS = 512
@@ -584,22 +596,7 @@ class OPPO:
     # ---------------------------------------------------------------------------- model files
     def save(self, path: str | Path) -> Path:
         """Write the model to a zip (``.zip`` added when the path has no suffix)."""
-        data = {
-            "oppo_sb_version": __version__,
-            "config": self.config.to_dict(),
-            "observation_space": box_to_json(self.observation_space),
-            "action_space": box_to_json(self.action_space),
-            "state_mean": self.state_mean.tolist(),
-            "state_std": self.state_std.tolist(),
-            "stats_fitted": self._stats_fitted,
-            "num_timesteps": self.num_timesteps,
-            "seed": self.seed,
-            "dataset_id": self.dataset_id,
-            "env_id": self.env_id,
-            "ref_scores": list(self.ref_scores) if self.ref_scores else None,
-            "rng_state": self._rng.bit_generator.state,
-            "trained_precision": self.trained_precision,
-        }
+        data = {"oppo_sb_version": __version__, **dump_fields(self, FILE_FIELDS)}
         weights = {**{f"encoder.{k}": v for k, v in self.encoder.state_dict().items()},
                    **{f"policy.{k}": v for k, v in self.policy.state_dict().items()},
                    "z_star": self.z_star.data}
@@ -615,29 +612,15 @@ class OPPO:
         ``precision`` are chosen for this machine, whatever the model was trained with."""
         data, weights, optimizer = read_model(path)
         source = model_path(path)
-        fields = ModelData(data, source)
         check_finite(weights, source)
-        config = OPPOConfig.from_dict(fields.mapping("config"))
-        obs_space, act_space = fields.box("observation_space"), fields.box("action_space")
-        obs_dim = int(np.prod(obs_space.shape))
-        ref_scores = data.get("ref_scores")
-        if ref_scores is not None:
-            ref_scores = tuple(float(v) for v in fields.numbers("ref_scores", 2))
-        model = cls(obs_space, act_space, config, seed=fields.integer("seed", 2**32 - 1),
-                    device=device, precision=precision, **kwargs)
-        model.state_mean = fields.numbers("state_mean", obs_dim)
-        model.state_std = fields.numbers("state_std", obs_dim, positive=True)
-        model._stats_fitted = fields.flag("stats_fitted")
-        model.num_timesteps = fields.integer("num_timesteps")
-        model.dataset_id, model.env_id = fields.text("dataset_id"), fields.text("env_id")
-        model.ref_scores = ref_scores
-        model.trained_precision = fields.text("trained_precision", ("fp32", "bf16"))
-        rng_state = fields.mapping("rng_state")
+        values = read_fields(data, FILE_FIELDS, source)
+        model = cls(values["observation_space"], values["action_space"], values["config"],
+                    seed=values["seed"], device=device, precision=precision, **kwargs)
         try:
             model.encoder.load_state_dict(_strip("encoder.", weights))
             model.policy.load_state_dict(_strip("policy.", weights))
             model.z_star.data.copy_(weights["z_star"])
-            model._rng.bit_generator.state = rng_state
+            apply_fields(model, values, FILE_FIELDS, skip=CONSTRUCTOR_FIELDS)
             torch_rng = optimizer["torch_rng"]
             if torch_rng.dtype != torch.uint8 or torch_rng.shape != model._torch_rng.shape:
                 raise ValueError("torch_rng is not a torch generator state")

@@ -30,9 +30,25 @@ from oppo_sb.datasets import (
 from oppo_sb.device import resolve_device
 from oppo_sb.errors import OPPOError
 from oppo_sb.preferences import PreferenceSet, as_preference_set
-from oppo_sb.save_util import ModelData, check_finite, model_path, read_model, write_model
+from oppo_sb.save_util import (
+    Field,
+    apply_fields,
+    check_finite,
+    dump_fields,
+    model_path,
+    read_fields,
+    read_model,
+    write_model,
+)
 
 SCALINGS = ("minmax", "standard", "none")
+FILE_FIELDS = (
+    Field("observation_dim", "dim"), Field("action_dim", "dim"), Field("hidden", "widths"),
+    Field("seed", "seed"), Field("state_mean", "numbers", size="observation_dim"),
+    Field("state_std", "positive", size="observation_dim"), Field("dataset_id", "text"),
+    Field("metrics", "mapping"))
+"""What a reward model file's ``data`` holds besides its format version."""
+CONSTRUCTOR_FIELDS = ("observation_dim", "action_dim", "hidden", "seed")
 
 
 class RewardModel:
@@ -209,30 +225,18 @@ class RewardModel:
     # ------------------------------------------------------------------------ model files
     def save(self, path: str | Path) -> Path:
         """Write a zip like :meth:`OPPO.save` (JSON + safetensors, no pickle)."""
-        data = {"oppo_sb_version": __version__, "observation_dim": self.observation_dim,
-                "action_dim": self.action_dim, "hidden": list(self.hidden), "seed": self.seed,
-                "state_mean": self.state_mean.tolist(), "state_std": self.state_std.tolist(),
-                "dataset_id": self.dataset_id, "metrics": self.metrics}
+        data = {"oppo_sb_version": __version__, **dump_fields(self, FILE_FIELDS)}
         return write_model(path, data, dict(self.net.state_dict()), {}, kind="reward_model")
 
     @classmethod
     def load(cls, path: str | Path, device: str = "auto") -> RewardModel:
         data, weights, _ = read_model(path, kind="reward_model")
         source = model_path(path)
-        fields = ModelData(data, source)
         check_finite(weights, source)
-        hidden = data.get("hidden")
-        if not isinstance(hidden, list) or not all(
-                isinstance(h, int) and not isinstance(h, bool) and 0 < h < 2**16 for h in hidden):
-            raise OPPOError(f"{source}: field hidden must be a list of layer widths; the file is "
-                            "damaged or was not written by oppo-sb")
-        obs_dim = fields.integer("observation_dim", 2**20)
-        model = cls(obs_dim, fields.integer("action_dim", 2**20), hidden,
-                    fields.integer("seed", 2**32 - 1), device)
-        model.state_mean = fields.numbers("state_mean", obs_dim)
-        model.state_std = fields.numbers("state_std", obs_dim, positive=True)
-        model.dataset_id = fields.text("dataset_id")
-        model.metrics = dict(fields.mapping("metrics"))
+        values = read_fields(data, FILE_FIELDS, source)
+        model = cls(values["observation_dim"], values["action_dim"], values["hidden"],
+                    values["seed"], device)
+        apply_fields(model, values, FILE_FIELDS, skip=CONSTRUCTOR_FIELDS)
         try:
             model.net.load_state_dict(weights)
         except (KeyError, RuntimeError, ValueError, TypeError) as exc:

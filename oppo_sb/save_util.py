@@ -1,4 +1,5 @@
-"""Model files: a zip with a JSON ``data`` entry and safetensors weights; never pickle.
+"""Model files: a zip with a JSON ``data`` entry and safetensors weights; never pickle. A class
+declares its ``data`` entries once (a tuple of :class:`Field`), read and written by this module.
 
 Entries: ``data`` (JSON: format version, config, spaces, normalisation, counters),
 ``weights.safetensors`` (networks and z*), ``optimizer.safetensors`` (AdamW moments and RNG
@@ -16,6 +17,7 @@ import tempfile
 import zipfile
 import zlib
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -257,6 +259,13 @@ class ModelData:
                             "numbers")
         return array.astype(np.float32)
 
+    def widths(self, key: str) -> list[int]:
+        value = self._value(key)
+        if not isinstance(value, list) or not all(
+                isinstance(h, int) and not isinstance(h, bool) and 0 < h < 2**16 for h in value):
+            raise self._bad(key, "a list of layer widths")
+        return value
+
     def box(self, key: str) -> gym.spaces.Box:
         space = self.mapping(key)
         shape, dtype = space.get("shape"), space.get("dtype")
@@ -277,6 +286,89 @@ class ModelData:
         if (bounds[0] > bounds[1]).any():
             raise self._bad(key, "a Box space with low <= high")
         return gym.spaces.Box(bounds[0], bounds[1], tuple(shape), dtype=np.dtype(dtype).type)
+
+
+@dataclass(frozen=True)
+class Field:
+    """One entry of a model file's ``data``: a class declares its entries once and both
+    :func:`dump_fields` (save) and :func:`read_fields` (load) follow the declaration.
+
+    ``kind`` is the form written and checked on reading: ``integer``, ``seed``, ``dim``,
+    ``flag``, ``text``, ``precision``, ``mapping``, ``box`` (a Box space), ``config``
+    (OPPOConfig), ``numbers`` / ``positive`` (``size`` names the field giving the length),
+    ``pair`` (two numbers or null), ``widths`` (layer sizes), ``rng`` (a numpy Generator's
+    state). ``attr`` is the attribute it comes from (default: ``name``)."""
+
+    name: str
+    kind: str
+    attr: str = ""
+    size: str = ""
+
+    @property
+    def attribute(self) -> str:
+        return self.attr or self.name
+
+
+def dump_fields(obj: Any, declared: tuple[Field, ...]) -> dict[str, Any]:
+    """The ``data`` entries of ``obj`` as JSON values."""
+    out: dict[str, Any] = {}
+    for f in declared:
+        value = getattr(obj, f.attribute)
+        if f.kind == "box":
+            value = box_to_json(value)
+        elif f.kind == "config":
+            value = value.to_dict()
+        elif f.kind in ("numbers", "positive"):
+            value = np.asarray(value).tolist()
+        elif f.kind in ("pair", "widths"):
+            value = None if value is None else list(value)
+        elif f.kind == "rng":
+            value = value.bit_generator.state
+        out[f.name] = value
+    return out
+
+
+def read_fields(data: dict[str, Any], declared: tuple[Field, ...], source: Path | str
+                ) -> dict[str, Any]:
+    """Each declared entry read and checked, in order (a ``size`` refers to an earlier one)."""
+    from oppo_sb.config import OPPOConfig
+
+    reader = ModelData(data, source)
+    values: dict[str, Any] = {}
+    simple: dict[str, Callable[[str], Any]] = {
+        "integer": reader.integer, "flag": reader.flag, "text": reader.text,
+        "seed": lambda n: reader.integer(n, 2**32 - 1), "dim": lambda n: reader.integer(n, 2**20),
+        "precision": lambda n: reader.text(n, ("fp32", "bf16")), "box": reader.box,
+        "widths": reader.widths}
+    for f in declared:
+        if f.kind in ("numbers", "positive"):
+            sized = values[f.size]
+            size = int(np.prod(sized.shape)) if isinstance(sized, gym.spaces.Box) else sized
+            value: Any = reader.numbers(f.name, size, positive=f.kind == "positive")
+        elif f.kind == "pair":
+            value = None if data.get(f.name) is None else tuple(
+                float(v) for v in reader.numbers(f.name, 2))
+        elif f.kind == "config":
+            value = OPPOConfig.from_dict(reader.mapping(f.name))
+        elif f.kind in ("mapping", "rng"):
+            value = reader.mapping(f.name)
+        else:
+            value = simple[f.kind](f.name)
+        values[f.name] = value
+    return values
+
+
+def apply_fields(obj: Any, values: dict[str, Any], declared: tuple[Field, ...],
+                 skip: tuple[str, ...] = ()) -> None:
+    """Set what :func:`read_fields` returned on ``obj`` (``skip``: given to its constructor).
+    A numpy state that numpy refuses raises ValueError."""
+    for f in declared:
+        if f.name in skip:
+            continue
+        if f.kind == "rng":
+            getattr(obj, f.attribute).bit_generator.state = values[f.name]
+        else:
+            setattr(obj, f.attribute, values[f.name])
 
 
 def check_finite(tensors: dict[str, torch.Tensor], source: Path | str) -> None:
