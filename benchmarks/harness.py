@@ -182,8 +182,10 @@ def oppo_config(spec: dict[str, Any]) -> dict[str, Any]:
     to the budget (the paper warms up over 10% of its steps)."""
     import yaml
 
+    from oppo_sb.config import read_yaml_fields
+
     path = HERE / "configs" / f"{spec['dataset']}.yaml"
-    values = yaml.safe_load(path.read_text()) if path.exists() else {}
+    values = read_yaml_fields(path) if path.exists() else {}
     values.update(PRESETS[spec["preset"]])
     values["warmup_steps"] = min(values.get("warmup_steps", 10_000), max(spec["steps"] // 10, 1))
     if spec["method"] == "oppo-a":
@@ -229,7 +231,7 @@ def _score_row(spec: dict[str, Any], method: str, returns: list[float], wall: fl
                refs: tuple[float, float] | None, **extra: Any) -> dict[str, Any]:
     import numpy as np
 
-    from oppo_sb.datasets import normalized_score
+    from oppo_sb.datasets import normalized_score, normalized_std
 
     mean, std = float(np.mean(returns)), float(np.std(returns))
     norm = normalized_score(mean, refs)
@@ -237,7 +239,7 @@ def _score_row(spec: dict[str, Any], method: str, returns: list[float], wall: fl
                                     "segment_len", "data")},
             "horizon": teacher_horizon(spec),
             "method": method, "score": mean, "score_std": std, "normalized": norm,
-            "normalized_std": None if refs is None else 100 * std / (refs[1] - refs[0]),
+            "normalized_std": normalized_std(std, refs),
             "returns": [float(r) for r in returns], "wall_s": round(wall, 1),
             "machine": spec["machine"], "date": spec["date"], "command": spec["command"],
             **extra}
@@ -372,20 +374,17 @@ def job_d3rlpy(spec: dict[str, Any]) -> list[dict[str, Any]]:
 
 def relabelled(spec: dict[str, Any], dataset_id: str) -> tuple[str, dict[str, Any]]:
     """Fit the Bradley-Terry model on this run's labels and relabel the dataset (cached)."""
-    from oppo_sb.datasets import as_trajectory_dataset, delete_local, local_ids
-    from oppo_sb.reward import RewardModel, relabelled_id
+    from oppo_sb.datasets import as_trajectory_dataset, local_ids
+    from oppo_sb.reward import RewardModel, relabel_with_preferences, relabelled_id
 
     target = relabelled_id(dataset_id, f"rpsi-{label_tag(spec)}")
     model_file = RUNS / slug(spec["dataset"]) / f"reward-{label_tag(spec)}.zip"
     if target in local_ids() and model_file.exists():
         return target, {"reward_model": RewardModel.load(model_file, device="cpu").metrics}
-    data = as_trajectory_dataset(f"minari:{dataset_id}")
-    prefs = preferences_for(spec, data)
-    model = RewardModel.for_dataset(data, seed=spec["seed"], device="cpu")
-    metrics = model.fit(data, prefs, steps=REWARD_MODEL_STEPS)
-    delete_local(target)
-    model.relabel(dataset_id, target)
-    model.save(model_file)
+    prefs = preferences_for(spec, as_trajectory_dataset(f"minari:{dataset_id}"))
+    _, _, metrics = relabel_with_preferences(
+        dataset_id, prefs, target, save_to=model_file, replace=True, seed=spec["seed"],
+        device="cpu", steps=REWARD_MODEL_STEPS)
     return target, {"reward_model": metrics}
 
 

@@ -18,7 +18,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from oppo_sb.config import OPPOConfig
+from oppo_sb.config import OPPOConfig, read_yaml_fields
 from oppo_sb.device import resolve_device, resolve_precision
 from oppo_sb.envs.build import Budget
 from oppo_sb.errors import OPPOError
@@ -141,18 +141,7 @@ def _load_config(path: Path | None, overrides: dict[str, Any],
                  base: dict[str, Any] | None = None) -> OPPOConfig:
     values: dict[str, Any] = dict(base or {})
     if path is not None:
-        import yaml
-
-        if not path.is_file():
-            raise OPPOError(f"--config {path} does not exist")
-        try:
-            loaded = yaml.safe_load(path.read_bytes().decode("utf-8"))
-        except (yaml.YAMLError, UnicodeDecodeError) as exc:
-            raise OPPOError(f"--config {path} is not valid YAML text "
-                            f"({str(exc).splitlines()[0][:80]})") from None
-        if not isinstance(loaded, dict):
-            raise OPPOError(f"{path} must hold a mapping of OPPOConfig fields")
-        values.update(loaded)
+        values.update(read_yaml_fields(path))
     values.update({k: v for k, v in overrides.items() if v is not None})
     return OPPOConfig.from_dict(values)
 
@@ -186,7 +175,7 @@ def _evaluate(model: Any, env_id: str, episodes: int, seed: int) -> tuple[float,
 def _score_line(label: str, mean: float, std: float | None,
                 refs: tuple[float, float] | None) -> str:
     """``label  return mean +- std  normalised ...``; no spread for single figures."""
-    from oppo_sb.datasets import normalized_score
+    from oppo_sb.datasets import normalized_score, normalized_std
 
     spread = f" +- {std:7.1f}" if std is not None else " " * 11
     line = f"{label:<22} return {mean:9.1f}{spread}"
@@ -194,7 +183,7 @@ def _score_line(label: str, mean: float, std: float | None,
     if norm is not None and refs is not None:
         line += f"   normalised {norm:6.1f}"
         if std is not None:
-            line += f" +- {100 * std / (refs[1] - refs[0]):5.1f}"
+            line += f" +- {normalized_std(std, refs):5.1f}"
     return line
 
 
@@ -447,14 +436,12 @@ def relabel(
 ) -> None:
     """Two-step baseline: learn a Bradley-Terry reward from preferences and write a copy of
     the dataset whose rewards are the learned ones, for any offline RL library."""
-    from oppo_sb.data import TrajectoryDataset
-    from oppo_sb.datasets import check_new_id, load_minari
-    from oppo_sb.reward import SCALINGS, RewardModel, relabelled_id
+    from oppo_sb.reward import SCALINGS, RewardModel, relabel_with_preferences
 
     if (preferences is None) == (reward_model is None):
         raise OPPOError("give either --preferences (train a reward model) or --reward-model "
                         "(use a trained one)")
-    _check_counts(("--steps", steps, 0), ("--batch-size", batch_size, 1), ("--seed", seed, 0))
+    _check_counts(("--steps", steps, 1), ("--batch-size", batch_size, 1), ("--seed", seed, 0))
     if not np.isfinite(learning_rate) or learning_rate <= 0:
         raise OPPOError(f"--learning-rate must be a finite number > 0, got {learning_rate}")
     if scale not in SCALINGS:
@@ -468,24 +455,17 @@ def relabel(
     if reward_model is None:
         check_output(with_zip_suffix(save_model), "--save-model")
     resolve_device(device)
-    source = load_minari(dataset)
-    output_id = output_id or relabelled_id(source.id)
-    check_new_id(output_id)  # before training, not after
-    if reward_model is not None:
-        model = RewardModel.load(reward_model, device=device)
-    else:
-        data = TrajectoryDataset.from_minari(source)
-        model = RewardModel.for_dataset(data, hidden=widths, seed=seed, device=device)
-        metrics = model.fit(data, preferences, steps=steps, batch_size=batch_size,
-                            learning_rate=learning_rate,
-                            progress=lambda step, m: console.print(
-                                f"step {step}: loss {m['loss']:.3f}, batch accuracy "
-                                f"{m['accuracy']:.1%}"))
+    given = None if reward_model is None else RewardModel.load(reward_model, device=device)
+    _, out, metrics = relabel_with_preferences(
+        dataset, preferences, output_id, reward_model=given, save_to=save_model, scale=scale,
+        hidden=widths, seed=seed, device=device, steps=steps, batch_size=batch_size,
+        learning_rate=learning_rate, progress=lambda step, m: console.print(
+            f"step {step}: loss {m['loss']:.3f}, batch accuracy {m['accuracy']:.1%}"))
+    if given is None:
         console.print("label accuracy: " + ", ".join(
             f"{k.removesuffix('_accuracy')} {v:.1%}" for k, v in metrics.items()
             if k.endswith("accuracy")))
-        console.print(f"Saved the reward model to {model.save(save_model)}")
-    out = model.relabel(source, output_id, scale=scale)
+        console.print(f"Saved the reward model to {with_zip_suffix(save_model)}")
     rewards = np.concatenate([e.rewards for e in out.iterate_episodes()])
     console.print(f"Wrote {out.id}: {out.total_episodes} episodes, {out.total_steps} steps, "
                   f"learned reward {rewards.mean():.3f} +- {rewards.std():.3f} "

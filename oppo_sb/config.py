@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from dataclasses import dataclass, fields
+from pathlib import Path
 from typing import Any
 
 from oppo_sb.errors import OPPOError
@@ -144,3 +146,23 @@ class OPPOConfig:
 
     def replace(self, **changes: Any) -> OPPOConfig:
         return self.from_dict({**self.to_dict(), **changes})
+
+
+def read_yaml_fields(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The OPPOConfig fields of a YAML file (e.g. ``benchmarks/configs/hopper-medium.yaml``)
+    as a mapping, for :meth:`OPPOConfig.from_dict`; any problem is one line."""
+    import yaml
+
+    source = Path(path)
+    if not source.is_file():
+        raise OPPOError(f"config file {source} does not exist")
+    try:
+        loaded = yaml.safe_load(source.read_bytes().decode("utf-8"))
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        raise OPPOError(f"config file {source} is not valid YAML text "
+                        f"({str(exc).splitlines()[0][:80]})") from None
+    if loaded is None:
+        return {}
+    if not isinstance(loaded, dict):
+        raise OPPOError(f"config file {source} must hold a mapping of OPPOConfig fields")
+    return loaded

@@ -87,6 +87,13 @@ def resolve_dataset_id(spec: str) -> str:
                     "namespace/name-v0 (e.g. mujoco/hopper/medium-v0)")
 
 
+def normalized_std(std: float, ref_scores: tuple[float, float] | None) -> float | None:
+    """A spread of raw returns on D4RL's scale (no offset): 100 * std / (ref_max - ref_min)."""
+    if ref_scores is None:
+        return None
+    return 100 * std / (ref_scores[1] - ref_scores[0])
+
+
 def normalized_score(raw: float, ref_scores: tuple[float, float] | None) -> float | None:
     """D4RL's scale: 100 * (raw - ref_min) / (ref_max - ref_min); None when refs are unknown."""
     if ref_scores is None:

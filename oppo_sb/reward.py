@@ -249,3 +249,35 @@ def relabelled_id(dataset_id: str, tag: str = "rpsi") -> str:
     """``ns/name-v0`` -> ``ns/name-<tag>-v0`` (the default id of a relabelled copy)."""
     match = re.fullmatch(r"(.+)-v(\d+)", dataset_id)
     return f"{match.group(1) if match else dataset_id}-{tag}-v0"
+
+
+def relabel_with_preferences(dataset: str, preferences: Any, output_id: str | None = None, *,
+                             reward_model: RewardModel | None = None,
+                             save_to: str | Path | None = None, replace: bool = False,
+                             scale: str = "minmax", hidden: Sequence[int] = (256, 256, 256),
+                             seed: int = 0, device: str = "auto",
+                             **fit: Any) -> tuple[RewardModel, Any, dict[str, float]]:
+    """The two-step baseline's first step: fit a Bradley-Terry reward model to
+    ``preferences`` on the Minari dataset ``dataset`` (or use ``reward_model``), save it to
+    ``save_to``, and write a copy of the dataset with the learned rewards as ``output_id``
+    (default ``<namespace>/<name>-rpsi-v0``). An existing ``output_id`` is refused before any
+    training, or with ``replace`` deleted once the new rewards are ready. ``fit`` goes to
+    :meth:`RewardModel.fit`. Returns the model, the new MinariDataset and the fit's metrics
+    (empty for a given model)."""
+    from oppo_sb.datasets import check_new_id, delete_local, read_minari
+
+    source = load_minari(dataset)
+    output_id = output_id or relabelled_id(source.id)
+    if not replace:
+        check_new_id(output_id)
+    metrics: dict[str, float] = {}
+    model = reward_model
+    if model is None:
+        data = read_minari(source)
+        model = RewardModel.for_dataset(data, hidden=hidden, seed=seed, device=device)
+        metrics = model.fit(data, preferences, **fit)
+        if save_to is not None:
+            model.save(save_to)
+    if replace:
+        delete_local(output_id)
+    return model, model.relabel(source, output_id, scale=scale), metrics

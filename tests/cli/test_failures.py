@@ -104,7 +104,7 @@ def test_a_failing_command_leaves_every_file_byte_identical(world, case):
     (["label", DATASET, "--horizon", "0", "-o", "{root}/p2"], "--horizon must be >= 1"),
     (["evaluate", "{root}/model.zip", "--episodes", "0"], "--episodes must be >= 1"),
     (["inspect", "{root}/model.zip", "--segments", "0"], "--segments must be >= 2"),
-    (["relabel", DATASET, "-p", "{root}/prefs", "--steps", "-1"], "--steps must be >= 0"),
+    (["relabel", DATASET, "-p", "{root}/prefs", "--steps", "0"], "--steps must be >= 1"),
     (["relabel", DATASET, "-p", "{root}/prefs", "--batch-size", "0"], "--batch-size"),
     (["relabel", DATASET, "-p", "{root}/prefs", "--learning-rate", "nan"], "--learning-rate"),
     (["relabel", DATASET, "-p", "{root}/prefs", "--scale", "log"], "--scale must be one of"),
