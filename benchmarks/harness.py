@@ -11,7 +11,7 @@
     python benchmarks/harness.py run --datasets hopper-medium --methods oppo \
         --labels 50000 --horizon 200                               # the public code's teacher
     python benchmarks/harness.py table                           # rewrites RESULTS.md
-    python benchmarks/harness.py context-use     # older OPPO rows: how much the policy reads z
+    python benchmarks/harness.py deploy          # older OPPO runs: the deployment variants
 
 Every method sees the same dataset, the same scripted labels (by seed and count), the same
 number of gradient steps and the same 10 evaluation episodes (env seeds 1000..1009) with its
@@ -23,7 +23,9 @@ on another machine gave other data) is refused rather than mixed into its table.
 add rows for the policy conditioned on the best and the worst dataset segment's embedding
 (``oppo@z_high``, ``oppo@z_low``) and, for seed 0, the z-space percentile (``zspace``);
 every OPPO row carries ``context_use``, the policy's action error with each window's own
-embedding, another window's and z*. d3rlpy (IQL, DT, BC) runs in its own environment
+embedding, another window's and z*, and every OPPO run adds rows for its policy deployed
+with z* rescaled to the dataset embeddings' norm and with the embedding nearest to z*
+(``oppo@z*-rescaled``, ``oppo@z-nearest``). d3rlpy (IQL, DT, BC) runs in its own environment
 (.venv-d3rlpy, see benchmarks/minari_consumers.sh) through benchmarks/d3rlpy_baselines.py.
 """
 
@@ -266,6 +268,7 @@ def job_oppo(spec: dict[str, Any]) -> list[dict[str, Any]]:
     if successes is not None:
         extra["success_rate"] = float(successes.mean())
     rows = [_score_row(spec, spec["method"], returns.tolist(), wall, data.ref_scores, **extra)]
+    rows += deployment_rows(spec, model, data, wall)
     if spec["method"] == "oppo" and not spec["variant"]:
         best, worst = data.extreme_segments(config.context_len)
         for label, segment in (("oppo@z_high", best), ("oppo@z_low", worst)):
@@ -289,6 +292,23 @@ def job_oppo(spec: dict[str, Any]) -> list[dict[str, Any]]:
                          "near_return": space.near_return(),
                          "mean_window_return": float(space.returns.mean()),
                          "figure": picture})
+    return rows
+
+
+def deployment_rows(spec: dict[str, Any], model: Any, data: Any, wall: float
+                    ) -> list[dict[str, Any]]:
+    """The final policy deployed with z* rescaled to the dataset embeddings' norm and with
+    the dataset embedding nearest to z* (``<method>@z*-rescaled``, ``<method>@z-nearest``)."""
+    from oppo_sb.analysis import deployment_contexts
+    from oppo_sb.envs.evaluation import evaluate_returns
+
+    rows = []
+    for name, z in deployment_contexts(model, data).items():
+        with model.using_context(z):
+            returns = evaluate_returns(model, data.env_spec.id, EVAL_EPISODES, EVAL_SEED,
+                                       n_envs=EVAL_EPISODES)
+        rows.append(_score_row(spec, f"{spec['method']}@{name}", returns.tolist(), wall,
+                               data.ref_scores))
     return rows
 
 
@@ -457,30 +477,31 @@ def command_run(args: argparse.Namespace) -> None:
         list(pool.map(one, specs))
 
 
-def command_context_use(args: argparse.Namespace) -> None:
-    """Add the context-use figures to finished OPPO rows that lack them (runs from before
-    the harness recorded them), computed from each run's saved final model."""
+def command_deploy(args: argparse.Namespace) -> None:
+    """Add the deployment-variant rows (:func:`deployment_rows`) of finished OPPO runs that
+    lack them, from each run's saved final model (runs from before the harness made them)."""
     import torch
 
     from oppo_sb import OPPO
-    from oppo_sb.analysis import context_use
     from oppo_sb.datasets import as_trajectory_dataset
 
     torch.set_num_threads(args.threads)
     rows = load_results()
-    todo = [r for r in rows if r["method"] in ("oppo", "oppo-a") and "context_use" not in r
+    have = {run_key({**r, "method": r["method"].split("@")[0]}) for r in rows
+            if r["method"].endswith("@z-nearest")}
+    todo = [r for r in rows if r["method"] in ("oppo", "oppo-a") and run_key(r) not in have
             and model_path(r).exists()]
     data: dict[str, Any] = {}
     for row in todo:
         if row["dataset"] not in data:
             data[row["dataset"]] = as_trajectory_dataset(f"minari:{row['dataset']}")
         model = OPPO.load(model_path(row), device="cpu")
-        row["context_use"] = dataclasses.asdict(context_use(model, data[row["dataset"]]))
-        print(f"{row['method']} {row['dataset']} seed {row['seed']} {row['variant']}: "
-              f"{row['context_use']}", flush=True)
-    if todo:  # rewritten whole, then renamed into place; no 'run' may append meanwhile
-        write_atomically(RESULTS, "".join(json.dumps(r) + "\n" for r in rows))
-    print(f"{len(todo)} rows updated", flush=True)
+        made = {**row, "command": invocation(), "date": datetime.date.today().isoformat()}
+        added = deployment_rows(made, model, data[row["dataset"]], row["wall_s"])
+        append_results(added)
+        print(f"{row['method']} {row['dataset']} seed {row['seed']} {row['variant']}: " + ", ".join(
+            f"{r['method']} {r['normalized']:.1f}" for r in added), flush=True)
+    print(f"{len(todo)} runs deployed", flush=True)
 
 
 def command_job(args: argparse.Namespace) -> None:
@@ -513,8 +534,8 @@ def main() -> None:
     job.add_argument("spec")
     table = sub.add_parser("table", help="rewrite benchmarks/RESULTS.md")
     table.add_argument("--output", type=Path, default=HERE / "RESULTS.md")
-    use = sub.add_parser("context-use", help="add context-use figures to older OPPO rows "
-                         "from their saved models (run while no 'run' is appending)")
+    use = sub.add_parser("deploy", help="add deployment-variant rows to finished OPPO runs "
+                         "from their saved models")
     use.add_argument("--threads", type=int, default=1)
     for p in (run, table, use):
         p.add_argument("--results", type=Path, default=RESULTS, help="the results file")
@@ -525,8 +546,8 @@ def main() -> None:
         command_run(args)
     elif args.command == "job":
         command_job(args)
-    elif args.command == "context-use":
-        command_context_use(args)
+    elif args.command == "deploy":
+        command_deploy(args)
     else:
         from tables import write_tables  # benchmarks/tables.py
 

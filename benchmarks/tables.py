@@ -121,8 +121,24 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str) -> list[
               "another window's, and from the deployment context z*, averaged over seeds. Own "
               "close to shuffled means the actions barely depend on z, so no context can "
               "steer the policy; z* well above shuffled means z* lies where the policy saw no "
-              "embedding. Runs older than the field got it from their saved final model "
-              "with `python benchmarks/harness.py context-use`.")
+              "embedding.")
+    deployed = [r for r in rows if "@z" in r["method"] and r["method"].split("@")[0] in (
+        "oppo", "oppo-a")]
+    if deployed:
+        keys = sorted({(r["dataset"], r["method"].split("@")[0], r["labels"], r["variant"])
+                       for r in deployed})
+        contexts = ("", "@z*-rescaled", "@z-nearest")
+        block("(g) Where to deploy: z*, z* rescaled to the embeddings' norm, the nearest "
+              "embedding", ["dataset", "method", "labels", "variant", "z*", "z* rescaled",
+                            "nearest embedding"],
+              [[d, NAMES[m], str(n), v or "-",
+                *(cell(select(rows, dataset=d, method=m + c, labels=n, variant=v))
+                  for c in contexts)] for d, m, n, v in keys],
+              deployed, "The final policy of each run under three contexts: z* as learned, "
+              "z* scaled to the mean norm of 1000 dataset windows' embeddings (the size of "
+              "context the policy was trained on), and the dataset embedding nearest to z*. "
+              "Rows made after training by `python benchmarks/harness.py deploy` carry its "
+              "command.")
     spaces = [r for r in rows if r["method"] == "zspace"]
     if spaces:
         out.extend(["### z-space: where z* sits among 1000 dataset windows (seed 0)", "",

@@ -61,6 +61,21 @@ class ContextUse:
     """The dataset actions' variance: the error of always answering their mean."""
 
 
+def deployment_contexts(model: Any, data: TrajectoryDataset, windows: int = 1000,
+                        seed: int = 0) -> dict[str, np.ndarray]:
+    """Contexts to deploy besides z*, from ``windows`` random dataset windows' embeddings:
+    ``z*-rescaled`` (z* scaled to their mean norm: the policy saw contexts of that size) and
+    ``z-nearest`` (the embedding nearest to z*: a context the policy was trained on)."""
+    length = model.config.context_len
+    z = model.encode(data.gather(*data.window_index(np.random.default_rng(seed), windows,
+                                                    length), length))
+    z_star = model.z_star.detach().cpu().numpy()
+    norms = np.linalg.norm(z, axis=1)
+    rescaled = z_star * norms.mean() / max(float(np.linalg.norm(z_star)), 1e-12)
+    nearest = z[int(np.argmin(np.linalg.norm(z - z_star, axis=1)))]
+    return {"z*-rescaled": rescaled.astype(np.float32), "z-nearest": nearest}
+
+
 def context_use(model: Any, data: TrajectoryDataset, windows: int = 1000, seed: int = 0,
                 chunk: int = 256) -> ContextUse:
     """Reconstruct the actions of ``windows`` random K-step windows with their own

@@ -183,8 +183,8 @@ def test_context_use_gets_a_table(tmp_path):
         in out.read_text()
 
 
-def test_context_use_backfill_adds_the_field_from_saved_models(tmp_path, monkeypatch,
-                                                               trained, dataset):
+def test_deploy_adds_the_deployment_rows_of_saved_runs(tmp_path, monkeypatch, trained,
+                                                       dataset):
     import argparse
 
     import oppo_sb.datasets
@@ -192,17 +192,38 @@ def test_context_use_backfill_adds_the_field_from_saved_models(tmp_path, monkeyp
     monkeypatch.setattr(harness, "RESULTS", tmp_path / "r.jsonl")
     monkeypatch.setattr(harness, "RUNS", tmp_path / "runs")
     monkeypatch.setattr(oppo_sb.datasets, "as_trajectory_dataset", lambda spec: dataset)
-    old, done, other = _row("oppo", 0, 50.0), {**_row("oppo", 1, 40.0), "context_use": {}}, \
-        _row("bc", 0, 30.0)
-    missing = _row("oppo", 2, 45.0)  # its model is gone: left as it is
+    extra = {"segment_len": 5, "data": {}, "date": "today", "wall_s": 1.0, "horizon": 5}
+    old, other = {**_row("oppo", 0, 50.0), **extra}, {**_row("bc", 0, 30.0), **extra}
+    missing = {**_row("oppo", 2, 45.0), **extra}  # its model is gone: left as it is
     harness.model_path(old).parent.mkdir(parents=True)
     trained.save(harness.model_path(old))
-    harness.append_results([old, done, other, missing])
-    harness.command_context_use(argparse.Namespace(threads=1))
+    harness.append_results([old, other, missing])
+    harness.command_deploy(argparse.Namespace(threads=1))
     rows = harness.load_results()
-    assert [r["seed"] for r in rows] == [0, 1, 0, 2]
-    assert set(rows[0]["context_use"]) == {"own", "shuffled", "deployed", "action_variance"}
-    assert rows[1] == done and rows[2] == other and rows[3] == missing
+    assert [r["method"] for r in rows] == ["oppo", "bc", "oppo", "oppo@z*-rescaled",
+                                           "oppo@z-nearest"]
+    assert all(r["seed"] == 0 and len(r["returns"]) == 10 for r in rows[3:])
+    assert all(r["command"].startswith("python benchmarks/harness.py") for r in rows[3:])
+    assert rows[3]["date"] != "today" and rows[3]["machine"] == "test cpu"
+    harness.command_deploy(argparse.Namespace(threads=1))  # nothing left to do
+    assert len(harness.load_results()) == 5
+    out = tmp_path / "RESULTS.md"
+    tables.write_tables(rows, out)
+    assert "(g) Where to deploy" in out.read_text()
+
+
+def test_deployment_contexts_are_z_star_sized_and_a_real_embedding(trained, dataset):
+    import numpy as np
+
+    from oppo_sb.analysis import deployment_contexts
+
+    out = deployment_contexts(trained, dataset, windows=50)
+    z = trained.encode(dataset.gather(*dataset.window_index(np.random.default_rng(0), 50, 5), 5))
+    assert np.isclose(np.linalg.norm(out["z*-rescaled"]), np.linalg.norm(z, axis=1).mean(),
+                      rtol=1e-5)
+    assert np.allclose(out["z*-rescaled"] / np.linalg.norm(out["z*-rescaled"]),
+                       trained.context / np.linalg.norm(trained.context), atol=1e-6)
+    assert any(np.array_equal(out["z-nearest"], row) for row in z)
 
 
 def _spec(**changes):
