@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 DEFAULT_LABELS = 1000
+MAIN_RESULTS = "benchmarks/results.jsonl"
 COMPARISON = ("oppo", "iql+r", "iql+rpsi", "dt+r", "bc")
 PUBLISHED = {
     # Normalised scores on D4RL's -v2 data, as published: OPPO (Kang et al. 2023, Table 3),
@@ -54,7 +55,8 @@ def commands(rows: Iterable[dict[str, Any]]) -> list[str]:
     return [f"    {c}" for c in seen]
 
 
-def budget_section(rows: list[dict[str, Any]], steps: int, preset: str) -> list[str]:
+def budget_section(rows: list[dict[str, Any]], steps: int, preset: str,
+                   results: str = "") -> list[str]:
     out = [f"## Budget: {steps} gradient steps, `{preset}` preset", ""]
     datasets = sorted({r["dataset"] for r in rows})
     base = [r for r in rows if r["variant"] == "" and r["labels"] == DEFAULT_LABELS]
@@ -65,7 +67,8 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str) -> list[
         if note:
             out.extend([note, ""])
         out.extend(markdown(header, body))
-        out.extend(["", "Produced by:", "", *commands(used), ""])
+        out.extend(["", "Reproduce (each row's own command is in the results file):", "",
+                    f"    {reproduce(used, results)}", ""])
 
     used = [r for r in base if r["method"] in COMPARISON]
     block("(a) OPPO against offline RL on true rewards and the two-step pipeline",
@@ -173,6 +176,81 @@ def manipulation_section(rows: list[dict[str, Any]]) -> list[str]:
     return out
 
 
+CLAIMS = (
+    # (paper claim, higher side, lower side, strict); each compared dataset by dataset.
+    ("Table 2: z* >= z_high", "oppo", "oppo@z_high", False),
+    ("Table 2: z_high > z_low", "oppo@z_high", "oppo@z_low", True),
+    ("Table 3: OPPO >= DT+r", "oppo", "dt+r", False),
+    ("Table 3: OPPO >= IQL+r_psi", "oppo", "iql+rpsi", False),
+    ("Table 4: OPPO > OPPO-a", "oppo", "oppo-a", True),
+)
+
+
+def verdict(high: Sequence[dict[str, Any]], low: Sequence[dict[str, Any]]) -> str:
+    """``holds`` when the high side's mean +- std lies wholly above the low side's, ``does
+    not hold`` when wholly below, else ``not settled`` (spreads overlap, or under 2 seeds)."""
+    a = [r["normalized"] for r in high if r.get("normalized") is not None]
+    b = [r["normalized"] for r in low if r.get("normalized") is not None]
+    if min(len(a), len(b)) < 2:
+        return "not settled (under 2 seeds)"
+    if np.mean(a) - np.std(a) > np.mean(b) + np.std(b):
+        return "holds"
+    if np.mean(a) + np.std(a) < np.mean(b) - np.std(b):
+        return "does not hold"
+    return "not settled (seed spreads overlap)"
+
+
+def summary_section(rows: list[dict[str, Any]]) -> list[str]:
+    """Each paper claim, dataset by dataset, at the longest budget where both of its sides
+    were measured (default labels and config)."""
+    base = [r for r in rows if r["variant"] == "" and r["labels"] == DEFAULT_LABELS]
+    body = []
+    for claim, high, low, _ in CLAIMS:
+        for d in sorted({r["dataset"] for r in base}):
+            budgets = sorted({(r["steps"], r["preset"]) for r in select(base, dataset=d)
+                              if select(base, dataset=d, method=high, steps=r["steps"],
+                                        preset=r["preset"])
+                              and select(base, dataset=d, method=low, steps=r["steps"],
+                                         preset=r["preset"])})
+            if not budgets:
+                continue
+            steps, preset = budgets[-1]
+            a, b = (select(base, dataset=d, method=m, steps=steps, preset=preset)
+                    for m in (high, low))
+            body.append([claim, d, f"{steps}, {preset}", verdict(a, b),
+                         f"{cell(a)} against {cell(b)}"])
+    out = ["## Summary: the paper's claims", "",
+           "Each claim at the longest budget (gradient steps, preset) where both of its sides "
+           "were measured; cells as in the tables below (mean +- std over seeds). A claim "
+           "holds where the first cell's spread lies wholly above the second's, does not "
+           "hold where wholly below, and is not settled otherwise. The paper trains 1e5 "
+           "gradient steps at the `paper` size; a verdict here is about the budget in its "
+           "row, not the paper's.", ""]
+    if not body:
+        return [*out, "No claim has both of its sides measured yet.", ""]
+    return [*out, *markdown(["claim", "dataset", "budget", "verdict", "cells"], body), ""]
+
+
+def reproduce(rows: Sequence[dict[str, Any]], results: str = "") -> str:
+    """One harness command that reruns (or completes) every run behind ``rows`` (into the
+    results file ``results`` unless it is the main one)."""
+    methods = sorted({r["method"].split("@")[0] for r in rows if r["method"] != "zspace"}
+                     | ({"oppo"} if any(r["method"] == "zspace" for r in rows) else set()))
+    parts = ["python benchmarks/harness.py run",
+             "--datasets " + ",".join(sorted({r["dataset"] for r in rows})),
+             "--methods " + ",".join(methods),
+             "--seeds " + ",".join(map(str, sorted({r["seed"] for r in rows}))),
+             "--steps " + ",".join(map(str, sorted({r["steps"] for r in rows}))),
+             "--preset " + ",".join(sorted({r["preset"] for r in rows}))]
+    labels = sorted({r["labels"] for r in rows})
+    if labels != [DEFAULT_LABELS]:
+        parts.append("--labels " + ",".join(map(str, labels)))
+    parts += [f"--variant {v}" for v in sorted({r["variant"] for r in rows if r["variant"]})]
+    if results and results != MAIN_RESULTS:
+        parts.append(f"--results {results}")
+    return " ".join(parts)
+
+
 def write_tables(rows: list[dict[str, Any]], path: Path,
                  command: str = "python benchmarks/harness.py table",
                  source: str = "benchmarks/results.jsonl") -> None:
@@ -189,8 +267,9 @@ def write_tables(rows: list[dict[str, Any]], path: Path,
              "its expert return), mean +- std over seeds, each seed's final policy evaluated "
              "on 10 episodes.", "",
              "Machine: " + "; ".join(machines) if machines else "No results yet.", ""]
+    lines.extend(summary_section(rows))
     for (steps, preset), group in sorted(groups.items()):
-        lines.extend(budget_section(group, steps, preset))
+        lines.extend(budget_section(group, steps, preset, source))
     if manipulation:
         lines.extend(manipulation_section(manipulation))
     notes = path.with_name(f"{path.stem}_NOTES.md")  # RESULTS.md reads RESULTS_NOTES.md

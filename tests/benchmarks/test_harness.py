@@ -278,3 +278,23 @@ def test_track_best_keeps_the_best_checkpoint_evaluation(tmp_path, monkeypatch, 
     _, progress = harness.train_resumably(_spec(track_best=True), dataset, prefs, TINY,
                                           "oppo_sb/PointGoal-v0")
     assert progress["best"]["step"] == 20 and progress["best"]["score"] == -10.0
+
+
+def test_the_summary_marks_each_claim_at_its_longest_budget(tmp_path):
+    rows = [_row("oppo", s, v) for s, v in enumerate((60.0, 62.0))]
+    rows += [_row("dt+r", s, v) for s, v in enumerate((40.0, 41.0))]
+    rows += [_row("oppo-a", s, v) for s, v in enumerate((55.0, 70.0))]
+    rows += [{**_row("oppo", 0, 10.0), "steps": 30000}, {**_row("dt+r", 0, 50.0), "steps": 30000}]
+    out = tmp_path / "RESULTS.md"
+    tables.write_tables(rows, out)
+    text = out.read_text()
+    summary = text.split("## Summary")[1].split("## Budget")[0]
+    assert "| Table 3: OPPO >= DT+r | hopper-medium | 30000, cpu | not settled (under 2 seeds)" \
+        in summary
+    assert "| Table 4: OPPO > OPPO-a | hopper-medium | 1000, cpu | not settled (seed spreads " \
+        "overlap) | 61.0 +- 1.0 (n=2) against 62.5 +- 7.5 (n=2) |" in summary
+    assert tables.verdict(rows[:2], rows[2:4]) == "holds"
+    assert tables.verdict(rows[2:4], rows[:2]) == "does not hold"
+    assert text.index("## Summary") < text.index("## Budget")
+    assert "    python benchmarks/harness.py run --datasets hopper-medium --methods oppo,oppo-a " \
+        "--seeds 0,1 --steps 1000 --preset cpu\n" in text  # one reproduce line per table
