@@ -50,7 +50,6 @@ from typing import Any
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 MAIN_RESULTS = HERE / "results.jsonl"
-RESULTS = MAIN_RESULTS  # --results replaces it
 RUNS = HERE / "runs"
 FIGURES = HERE / "figures"
 D3RLPY_PYTHON = ROOT / ".venv-d3rlpy" / "bin" / "python"
@@ -91,7 +90,8 @@ def data_stamp(dataset: str) -> dict[str, Any]:
             "return_mean": round(float(np.mean(returns)), 1)}
 
 
-def check_same_data(rows: list[dict[str, Any]], dataset: str, stamp: dict[str, Any]) -> None:
+def check_same_data(rows: list[dict[str, Any]], dataset: str, stamp: dict[str, Any],
+                    results: Path) -> None:
     """Refuse to add rows on data other than the rows already in the results file used."""
     def say(d: dict[str, Any]) -> str:
         return f"{d['episodes']} episodes, {d['steps']} steps, mean return {d['return_mean']}"
@@ -99,7 +99,7 @@ def check_same_data(rows: list[dict[str, Any]], dataset: str, stamp: dict[str, A
     for row in rows:
         if row["dataset"] == dataset and row.get("data", stamp) != stamp:
             raise SystemExit(
-                f"{RESULTS.name} holds {dataset} rows measured on another build of it "
+                f"{results.name} holds {dataset} rows measured on another build of it "
                 f"({say(row['data'])}; this one: {say(stamp)}); pass --results <new file> "
                 "to start a table for this build")
 
@@ -131,14 +131,13 @@ def run_tag(spec: dict[str, Any], seed: bool = True) -> str:
     return f"{label_tag(spec, seed)}-{spec['steps']}-{spec['preset']}"
 
 
-def model_path(spec: dict[str, Any]) -> Path:
+def final_model_file(spec: dict[str, Any]) -> Path:
     """Where an OPPO run keeps its final model."""
     name = f"{spec['method']}{'[' + spec['variant'] + ']' if spec['variant'] else ''}"
     return RUNS / slug(spec["dataset"]) / f"{name}-{run_tag(spec)}.zip"
 
 
-def load_results(path: Path | None = None) -> list[dict[str, Any]]:
-    path = path or RESULTS
+def load_results(path: Path) -> list[dict[str, Any]]:
     if not path.exists():
         return []
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
@@ -147,8 +146,8 @@ def load_results(path: Path | None = None) -> list[dict[str, Any]]:
 _append_lock = threading.Lock()
 
 
-def append_results(rows: list[dict[str, Any]], path: Path | None = None) -> None:
-    with _append_lock, (path or RESULTS).open("a") as fh:
+def append_results(rows: list[dict[str, Any]], path: Path) -> None:
+    with _append_lock, path.open("a") as fh:
         for row in rows:
             fh.write(json.dumps(row) + "\n")
         fh.flush()
@@ -324,7 +323,7 @@ def train_resumably(spec: dict[str, Any], data: Any, prefs: Any, config: Any,
     from oppo_sb.datasets import normalized_score
     from oppo_sb.envs.evaluation import evaluate_returns
 
-    final = model_path(spec)
+    final = final_model_file(spec)
     checkpoint = final.with_name(final.stem + ".ckpt.zip")
     progress_file = final.with_name(final.stem + ".progress.json")
     progress: dict[str, Any] = {"wall_s": 0.0, "step": 0, "best": None}
@@ -421,11 +420,11 @@ def command_run(args: argparse.Namespace) -> None:
     for method in methods:
         if method not in METHODS:
             raise SystemExit(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
-    rows = load_results()
+    rows = load_results(args.results)
     done = {run_key(r) for r in rows if r["method"] in METHODS}
     stamps = {d: data_stamp(d) for d in args.datasets.split(",")}
     for dataset, stamp in stamps.items():
-        check_same_data(rows, dataset, stamp)
+        check_same_data(rows, dataset, stamp, args.results)
     specs = []
     for dataset, method, labels, variant, seed in itertools.product(
             stamps, methods, [int(n) for n in args.labels.split(",")], args.variant or [""],
@@ -436,12 +435,12 @@ def command_run(args: argparse.Namespace) -> None:
                 "labels": labels, "variant": variant, "preset": args.preset,
                 "segment_len": args.segment_len, "horizon": args.horizon,
                 "data": stamps[dataset], "threads": args.threads,
-                "figures": str(figures_for(RESULTS)),
+                "figures": str(figures_for(args.results)),
                 "checkpoint_every": args.checkpoint_every, "track_best": args.track_best,
                 "machine": machine(), "date": datetime.date.today().isoformat(),
                 "command": invocation()}
         if run_key(spec) in done:
-            print(f"skip {method} {dataset} seed {seed} (in {RESULTS})", flush=True)
+            print(f"skip {method} {dataset} seed {seed} (in {args.results})", flush=True)
             continue
         specs.append(spec)
     print(f"{len(specs)} runs to do", flush=True)
@@ -465,7 +464,7 @@ def command_run(args: argparse.Namespace) -> None:
             say(f"FAILED {label}: {' | '.join(tail)}")
             return
         rows = json.loads(lines[-1])
-        append_results(rows)
+        append_results(rows, args.results)
         scores = ", ".join(
             f"{r['method']} " + (f"{r['normalized']:.1f}" if r.get("normalized") is not None
                                  else f"return {r['score']:.1f}")
@@ -486,19 +485,19 @@ def command_deploy(args: argparse.Namespace) -> None:
     from oppo_sb.datasets import as_trajectory_dataset
 
     torch.set_num_threads(args.threads)
-    rows = load_results()
+    rows = load_results(args.results)
     have = {run_key({**r, "method": r["method"].split("@")[0]}) for r in rows
             if r["method"].endswith("@z-nearest")}
     todo = [r for r in rows if r["method"] in ("oppo", "oppo-a") and run_key(r) not in have
-            and model_path(r).exists()]
+            and final_model_file(r).exists()]
     data: dict[str, Any] = {}
     for row in todo:
         if row["dataset"] not in data:
             data[row["dataset"]] = as_trajectory_dataset(f"minari:{row['dataset']}")
-        model = OPPO.load(model_path(row), device="cpu")
+        model = OPPO.load(final_model_file(row), device="cpu")
         made = {**row, "command": invocation(), "date": datetime.date.today().isoformat()}
         added = deployment_rows(made, model, data[row["dataset"]], row["wall_s"])
-        append_results(added)
+        append_results(added, args.results)
         print(f"{row['method']} {row['dataset']} seed {row['seed']} {row['variant']}: " + ", ".join(
             f"{r['method']} {r['normalized']:.1f}" for r in added), flush=True)
     print(f"{len(todo)} runs deployed", flush=True)
@@ -509,7 +508,6 @@ def command_job(args: argparse.Namespace) -> None:
 
 
 def main() -> None:
-    global RESULTS
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run what is missing from the results file")
@@ -538,10 +536,8 @@ def main() -> None:
                          "from their saved models")
     use.add_argument("--threads", type=int, default=1)
     for p in (run, table, use):
-        p.add_argument("--results", type=Path, default=RESULTS, help="the results file")
+        p.add_argument("--results", type=Path, default=MAIN_RESULTS, help="the results file")
     args = parser.parse_args()
-    if args.command != "job":
-        RESULTS = args.results
     if args.command == "run":
         command_run(args)
     elif args.command == "job":
@@ -551,8 +547,8 @@ def main() -> None:
     else:
         from tables import write_tables  # benchmarks/tables.py
 
-        write_tables(load_results(), args.output, invocation(),
-                     os.path.relpath(RESULTS.resolve(), ROOT))
+        write_tables(load_results(args.results), args.output, invocation(),
+                     os.path.relpath(args.results.resolve(), ROOT))
 
 
 if __name__ == "__main__":

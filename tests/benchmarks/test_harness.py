@@ -30,25 +30,24 @@ def _row(method, seed, normalized, dataset="hopper-medium", labels=1000, variant
 
 
 def test_results_append_and_skip(tmp_path, monkeypatch):
-    monkeypatch.setattr(harness, "RESULTS", tmp_path / "r.jsonl")
+    results = tmp_path / "r.jsonl"
     rows = [_row("oppo", 0, 50.0), _row("bc", 0, 40.0)]
-    harness.append_results(rows)
-    harness.append_results([_row("oppo", 1, 60.0)])
-    loaded = harness.load_results()
+    harness.append_results(rows, results)
+    harness.append_results([_row("oppo", 1, 60.0)], results)
+    loaded = harness.load_results(results)
     assert loaded == [*rows, _row("oppo", 1, 60.0)]
     assert harness.run_key(_row("oppo", 1, 0.0)) in {harness.run_key(r) for r in loaded}
 
 
 def test_rows_of_another_build_of_a_dataset_are_not_mixed(tmp_path, monkeypatch):
-    monkeypatch.setattr(harness, "RESULTS", tmp_path / "r.jsonl")
     built = {"episodes": 1031, "steps": 1_031_000, "return_mean": 3977.3}
     rows = [{**_row("oppo", 0, 50.0), "data": built}, _row("bc", 0, 40.0),  # unstamped
             {**_row("bc", 0, 40.0, dataset="walker2d-medium"), "data": {**built, "steps": 2}}]
-    harness.check_same_data(rows, "hopper-medium", dict(built))
+    harness.check_same_data(rows, "hopper-medium", dict(built), tmp_path / "r.jsonl")
     rebuilt = {**built, "return_mean": 3757.6}  # same counts, other data
     with pytest.raises(SystemExit, match=r"another build of it \(1031 episodes, 1031000 steps, "
                        r"mean return 3977.3; this one: .* mean return 3757.6\); pass --results"):
-        harness.check_same_data(rows, "hopper-medium", rebuilt)
+        harness.check_same_data(rows, "hopper-medium", rebuilt, tmp_path / "r.jsonl")
 
 
 def test_each_results_file_keeps_its_own_figures(tmp_path):
@@ -189,24 +188,24 @@ def test_deploy_adds_the_deployment_rows_of_saved_runs(tmp_path, monkeypatch, tr
 
     import oppo_sb.datasets
 
-    monkeypatch.setattr(harness, "RESULTS", tmp_path / "r.jsonl")
     monkeypatch.setattr(harness, "RUNS", tmp_path / "runs")
     monkeypatch.setattr(oppo_sb.datasets, "as_trajectory_dataset", lambda spec: dataset)
     extra = {"segment_len": 5, "data": {}, "date": "today", "wall_s": 1.0, "horizon": 5}
     old, other = {**_row("oppo", 0, 50.0), **extra}, {**_row("bc", 0, 30.0), **extra}
     missing = {**_row("oppo", 2, 45.0), **extra}  # its model is gone: left as it is
-    harness.model_path(old).parent.mkdir(parents=True)
-    trained.save(harness.model_path(old))
-    harness.append_results([old, other, missing])
-    harness.command_deploy(argparse.Namespace(threads=1))
-    rows = harness.load_results()
+    harness.final_model_file(old).parent.mkdir(parents=True)
+    trained.save(harness.final_model_file(old))
+    results = tmp_path / "r.jsonl"
+    harness.append_results([old, other, missing], results)
+    harness.command_deploy(argparse.Namespace(threads=1, results=results))
+    rows = harness.load_results(results)
     assert [r["method"] for r in rows] == ["oppo", "bc", "oppo", "oppo@z*-rescaled",
                                            "oppo@z-nearest"]
     assert all(r["seed"] == 0 and len(r["returns"]) == 10 for r in rows[3:])
     assert all(r["command"].startswith("python benchmarks/harness.py") for r in rows[3:])
     assert rows[3]["date"] != "today" and rows[3]["machine"] == "test cpu"
-    harness.command_deploy(argparse.Namespace(threads=1))  # nothing left to do
-    assert len(harness.load_results()) == 5
+    harness.command_deploy(argparse.Namespace(threads=1, results=results))  # nothing to do
+    assert len(harness.load_results(results)) == 5
     out = tmp_path / "RESULTS.md"
     tables.write_tables(rows, out)
     assert "(g) Where to deploy" in out.read_text()
@@ -253,7 +252,7 @@ def test_an_interrupted_oppo_run_resumes_bit_exact_from_its_checkpoint(
     monkeypatch.setattr(OPPO, "learn", interrupted)
     with pytest.raises(KeyboardInterrupt):
         harness.train_resumably(_spec(), dataset, prefs, TINY)
-    final = harness.model_path(_spec())
+    final = harness.final_model_file(_spec())
     checkpoint = final.with_name(final.stem + ".ckpt.zip")
     assert not final.exists() and OPPO.load(checkpoint).num_timesteps == 20
     monkeypatch.setattr(OPPO, "learn", learn)
