@@ -322,29 +322,22 @@ def train_resumably(spec: dict[str, Any], data: Any, prefs: Any, config: Any,
     from oppo_sb import OPPO
     from oppo_sb.datasets import normalized_score
     from oppo_sb.envs.evaluation import evaluate_returns
+    from oppo_sb.training import train
 
     final = final_model_file(spec)
-    checkpoint = final.with_name(final.stem + ".ckpt.zip")
     progress_file = final.with_name(final.stem + ".progress.json")
     progress: dict[str, Any] = {"wall_s": 0.0, "step": 0, "best": None}
     if progress_file.exists():
         progress = json.loads(progress_file.read_text())
-    for source in (final, checkpoint):
-        if source.exists():
-            model = OPPO.load(source, device="cpu")
-            if model.config != config:
-                raise SystemExit(f"{source} was trained with another config; delete it (and "
-                                 f"{progress_file.name}) to start this run again")
-            break
-    else:
-        model = OPPO(data.observation_space, data.action_space, config, seed=spec["seed"],
-                     device="cpu")
-    every = spec.get("checkpoint_every") or spec["steps"]
-    while model.num_timesteps < spec["steps"]:
-        started = time.perf_counter()
-        model.learn(data, prefs, min(every, spec["steps"] - model.num_timesteps),
-                    log_interval=0, reset_num_timesteps=False)
-        progress["wall_s"] = round(progress["wall_s"] + time.perf_counter() - started, 1)
+    if final.exists():  # trained, but its rows were never written
+        model = OPPO.load(final, device="cpu")
+        if model.config != config:
+            raise SystemExit(f"{final} was trained with another config; delete it (and "
+                             f"{progress_file.name}) to start this run again")
+        return model, progress
+
+    def record(model: Any, seconds: float) -> None:
+        progress["wall_s"] = round(progress["wall_s"] + seconds, 1)
         progress["step"] = model.num_timesteps
         if spec.get("track_best") and env_id is not None:
             returns = evaluate_returns(model, env_id, EVAL_EPISODES, EVAL_SEED,
@@ -354,10 +347,10 @@ def train_resumably(spec: dict[str, Any], data: Any, prefs: Any, config: Any,
             if best is None or score > best["score"]:
                 progress["best"] = {"step": model.num_timesteps, "score": score,
                                     "normalized": normalized_score(score, data.ref_scores)}
-        done = model.num_timesteps >= spec["steps"]
-        model.save(final if done else checkpoint)
         write_atomically(progress_file, json.dumps(progress))
-    checkpoint.unlink(missing_ok=True)
+
+    model = train(data, prefs, config, spec["steps"], final, seed=spec["seed"], device="cpu",
+                  checkpoint_every=spec.get("checkpoint_every") or 0, after_chunk=record)
     return model, progress
 
 

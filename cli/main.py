@@ -218,15 +218,20 @@ def train(
     eval_episodes: int = typer.Option(10, help="Episodes per evaluation (0: no evaluation)."),
     checkpoint_freq: int = typer.Option(0, help="Save a checkpoint every N steps next to "
                                         "--output (0: never)."),
-    resume: Path = typer.Option(None, help="Continue training from this model file."),
+    resume: Path = typer.Option(None, help="Continue training from this model file (until "
+                                "--steps in all)."),
+    checkpoint_every: int = typer.Option(0, help="Save <output>.ckpt.zip every N steps; the "
+                                         "same command run again continues from it, "
+                                         "bit-exact (0: no checkpoint)."),
     **config_fields: Any,
 ) -> None:
     """Train OPPO on a dataset and preferences, save the model, report returns."""
     from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
     from stable_baselines3.common.logger import configure
 
-    from oppo_sb import OPPO
     from oppo_sb.preferences import PreferenceSet, scripted_preferences
+    from oppo_sb.training import checkpoint_file
+    from oppo_sb.training import train as train_run
 
     if dataset is None:
         from oppo_sb.envs import toy_dataset
@@ -243,6 +248,7 @@ def train(
     _check_counts(("--steps", total, 0), ("--eval-episodes", eval_episodes, 0),
                   ("--eval-freq", eval_freq, 0), ("--queries", queries, 1),
                   ("--checkpoint-freq", checkpoint_freq, 0), ("--seed", seed, 0),
+                  ("--checkpoint-every", checkpoint_every, 0),
                   ("--segment-len", 1 if segment_len is None else segment_len, 1))
     if eval_freq > 0 and eval_episodes == 0:
         raise OPPOError("--eval-freq needs --eval-episodes >= 1")
@@ -260,23 +266,10 @@ def train(
                       f"scripted teacher labels {queries} pairs of {length}-step segments by "
                       "their true return.")
         prefs = scripted_preferences(data, queries, length, seed=seed)
-    if resume is not None:
-        if config is not None or any(v is not None for v in config_fields.values()):
-            raise OPPOError("--resume continues with the model file's own config; drop "
-                            "--config and the config options")
-        model = OPPO.load(resume, device=device, precision=precision)
-        if model.dataset_id is not None and data.dataset_id != model.dataset_id:
-            raise OPPOError(f"--resume continues training on the model's dataset "
-                            f"{model.dataset_id!r} (its state normalisation comes from it), "
-                            f"not {data.dataset_id!r}; pass --dataset minari:{model.dataset_id}")
-        remaining = max(total - model.num_timesteps, 0)
-        console.print(f"Resuming {resume} at step {model.num_timesteps}; {remaining} to go.")
-    else:
-        model = OPPO(data.observation_space, data.action_space, cfg, seed=seed, device=device,
-                     precision=precision)
-        remaining = total
-    if log_dir is not None:
-        model.set_logger(configure(str(log_dir), ["csv", "tensorboard"]))
+    if resume is not None and (config is not None
+                               or any(v is not None for v in config_fields.values())):
+        raise OPPOError("--resume continues with the model file's own config; drop "
+                        "--config and the config options")
     callbacks: list[Any] = []
     if eval_freq > 0:
         if env_id is None:
@@ -286,11 +279,19 @@ def train(
     if checkpoint_freq > 0:
         callbacks.append(CheckpointCallback(checkpoint_freq, str(output.parent / "checkpoints"),
                                             name_prefix=output.stem))
-    console.print(f"Training on {model.device} in {model.precision}.")
-    model.learn(data, prefs, remaining, callback=callbacks, progress_bar=True,
-                reset_num_timesteps=resume is None, log_interval=100 if log_dir else 0)
-    path = model.save(output)
-    console.print(f"Saved {path} ({model.num_timesteps} gradient steps).")
+    ckpt = checkpoint_file(output)
+    if checkpoint_every and ckpt.exists():
+        console.print(f"Continuing from {ckpt}.")
+    elif resume is not None:
+        console.print(f"Resuming {resume}.")
+    console.print(f"Training on {resolve_device(device)} in "
+                  f"{resolve_precision(precision, resolve_device(device))}.")
+    model = train_run(data, prefs, cfg, total, output, seed=seed, device=device,
+                      precision=precision, resume=resume, checkpoint_every=checkpoint_every,
+                      callback=callbacks, progress_bar=True,
+                      logger=None if log_dir is None else configure(str(log_dir),
+                                                                    ["csv", "tensorboard"]))
+    console.print(f"Saved {with_zip_suffix(output)} ({model.num_timesteps} gradient steps).")
     if env_id is None or data.rewards is None or eval_episodes == 0:
         return
     mean, std = _evaluate(model, env_id, eval_episodes, seed)

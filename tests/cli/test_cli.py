@@ -224,3 +224,21 @@ def test_zero_steps_and_zero_eval_episodes_mean_zero(tmp_path):
     assert out.exit_code == 0, out.output
     assert OPPO.load(tmp_path / "m.zip").num_timesteps == 0
     assert "policy under z*" not in out.output
+
+
+def test_a_checkpointed_run_continues_where_it_stopped(tmp_path):
+    from oppo_sb.training import checkpoint_file
+
+    out = tmp_path / "m.zip"
+    checkpoint = checkpoint_file(out)
+    args = ["train", "--steps", "20", "--checkpoint-every", "10", "--eval-episodes", "0",
+            "--queries", "40", "-o", out, *TINY]
+    first = invoke(*args)
+    assert first.exit_code == 0, first.output
+    assert OPPO.load(out).num_timesteps == 20 and not checkpoint.exists()
+    # A stopped run leaves its checkpoint; the same command continues from it.
+    OPPO.load(out).save(checkpoint)
+    out.unlink()
+    again = invoke(*[a if a != "20" else "30" for a in args])
+    assert again.exit_code == 0 and "Continuing from" in again.output, again.output
+    assert OPPO.load(out).num_timesteps == 30 and not checkpoint.exists()

@@ -112,6 +112,7 @@ def test_a_failing_command_leaves_every_file_byte_identical(world, case):
     (["datasets", "build", "pointgoal-random", "--n-envs", "0"], "n_envs must be"),
     (["datasets", "demos", "Lift", "--episodes", "0"], "--episodes must be >= 1"),
     (["train", "--steps", "1", "--checkpoint-freq", "-1"], "--checkpoint-freq must be >= 0"),
+    (["train", "--steps", "1", "--checkpoint-every", "-5"], "--checkpoint-every must be >= 0"),
     (["train", "--steps", "1", "--device", "tpu"], "unknown device 'tpu'"),
     (["train", "--steps", "1", "--precision", "fp8"], "precision must be one of"),
     (["train", "--steps", "1", "--alpha", "inf"], "alpha must be a finite number"),
