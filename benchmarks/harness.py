@@ -104,37 +104,65 @@ def check_same_data(rows: list[dict[str, Any]], dataset: str, stamp: dict[str, A
                 "to start a table for this build")
 
 
-def teacher_horizon(spec: dict[str, Any]) -> int:
-    """Steps the scripted teacher scores from a segment's start (rows without the field, and
-    runs without --horizon, scored the segment itself)."""
-    return spec.get("horizon") or spec.get("segment_len", SEGMENT_LEN)
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    """One run of a grid: the method, its data and labels, its budget, and what its rows
+    record about where they were made. A finished row reads back as its run's spec
+    (:meth:`of`), so rows and runs share one key and one set of file names."""
 
+    method: str
+    dataset: str
+    seed: int
+    steps: int
+    labels: int
+    variant: str = ""
+    preset: str = "cpu"
+    segment_len: int = SEGMENT_LEN
+    horizon: int | None = None
+    """Steps the scripted teacher scores from a segment's start (None: the segment)."""
+    data: dict[str, Any] = dataclasses.field(default_factory=dict)
+    threads: int = 1
+    figures: str = ""
+    checkpoint_every: int = 0
+    track_best: bool = False
+    machine: str = ""
+    date: str = ""
+    command: str = ""
 
-def run_key(spec: dict[str, Any]) -> tuple[Any, ...]:
-    return (spec["method"], spec["dataset"], spec["seed"], spec["steps"], spec["labels"],
-            spec["variant"], spec["preset"], spec.get("segment_len", SEGMENT_LEN),
-            teacher_horizon(spec))
+    @classmethod
+    def of(cls, row: dict[str, Any]) -> RunSpec:
+        """The spec behind a results row (rows older than a field have its default)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in row.items() if k in names})
 
+    @property
+    def teacher_horizon(self) -> int:
+        return self.horizon or self.segment_len
 
-def label_tag(spec: dict[str, Any], seed: bool = True) -> str:
-    """The labels' part of file names and dataset ids: count, seed (unless ``seed`` is False)
-    and, when not the default, segment length, so runs with other labels never reuse these."""
-    k = spec.get("segment_len", SEGMENT_LEN)
-    horizon = teacher_horizon(spec)
-    return (f"l{spec['labels']}" + (f"-s{spec['seed']}" if seed else "")
-            + (f"-k{k}" if k != SEGMENT_LEN else "") + (f"-h{horizon}" if horizon != k else ""))
+    @property
+    def key(self) -> tuple[Any, ...]:
+        return (self.method, self.dataset, self.seed, self.steps, self.labels, self.variant,
+                self.preset, self.segment_len, self.teacher_horizon)
 
+    def label_tag(self, seed: bool = True) -> str:
+        """The labels' part of file names and dataset ids: count, seed (unless ``seed`` is
+        False) and, when not the default, segment length and horizon, so runs with other
+        labels never reuse these."""
+        k, horizon = self.segment_len, self.teacher_horizon
+        return (f"l{self.labels}" + (f"-s{self.seed}" if seed else "")
+                + (f"-k{k}" if k != SEGMENT_LEN else "")
+                + (f"-h{horizon}" if horizon != k else ""))
 
-def run_tag(spec: dict[str, Any], seed: bool = True) -> str:
-    """Labels, budget and preset as one file-name part, so runs that differ in any of them
-    never share a model file or a figure."""
-    return f"{label_tag(spec, seed)}-{spec['steps']}-{spec['preset']}"
+    def run_tag(self, seed: bool = True) -> str:
+        """Labels, budget and preset as one file-name part, so runs that differ in any of
+        them never share a model file or a figure."""
+        return f"{self.label_tag(seed)}-{self.steps}-{self.preset}"
 
-
-def final_model_file(spec: dict[str, Any]) -> Path:
-    """Where an OPPO run keeps its final model."""
-    name = f"{spec['method']}{'[' + spec['variant'] + ']' if spec['variant'] else ''}"
-    return RUNS / slug(spec["dataset"]) / f"{name}-{run_tag(spec)}.zip"
+    @property
+    def final_model_file(self) -> Path:
+        """Where an OPPO run keeps its final model."""
+        name = f"{self.method}{'[' + self.variant + ']' if self.variant else ''}"
+        return RUNS / slug(self.dataset) / f"{name}-{self.run_tag()}.zip"
 
 
 def load_results(path: Path) -> list[dict[str, Any]]:
@@ -178,20 +206,20 @@ def machine() -> str:
     return f"{cpu}, {os.cpu_count()} cores"
 
 
-def oppo_config(spec: dict[str, Any]) -> dict[str, Any]:
+def oppo_config(spec: RunSpec) -> dict[str, Any]:
     """The dataset's paper config, the preset's overrides, the variant's, and warm-up scaled
     to the budget (the paper warms up over 10% of its steps)."""
     import yaml
 
     from oppo_sb.config import read_yaml_fields
 
-    path = HERE / "configs" / f"{spec['dataset']}.yaml"
+    path = HERE / "configs" / f"{spec.dataset}.yaml"
     values = read_yaml_fields(path) if path.exists() else {}
-    values.update(PRESETS[spec["preset"]])
-    values["warmup_steps"] = min(values.get("warmup_steps", 10_000), max(spec["steps"] // 10, 1))
-    if spec["method"] == "oppo-a":
+    values.update(PRESETS[spec.preset])
+    values["warmup_steps"] = min(values.get("warmup_steps", 10_000), max(spec.steps // 10, 1))
+    if spec.method == "oppo-a":
         values["alpha"] = 0.0
-    for item in filter(None, spec["variant"].split(",")):
+    for item in filter(None, spec.variant.split(",")):
         key, value = item.split("=", 1)
         values[key] = yaml.safe_load(value)
     return values
@@ -215,20 +243,20 @@ def _threads(count: int) -> None:
 
 
 # ---------------------------------------------------------------------------------- jobs
-def preferences_for(spec: dict[str, Any], data: Any) -> Any:
+def preferences_for(spec: RunSpec, data: Any) -> Any:
     """The scripted labels every method of this (dataset, labels, seed) shares."""
     from oppo_sb import PreferenceSet, scripted_preferences
 
-    path = RUNS / "prefs" / f"{slug(spec['dataset'])}-{label_tag(spec)}.zip"
+    path = RUNS / "prefs" / f"{slug(spec.dataset)}-{spec.label_tag()}.zip"
     if path.exists():
         return PreferenceSet.load(path)
-    prefs = scripted_preferences(data, spec["labels"], spec["segment_len"], seed=spec["seed"],
-                                 horizon=teacher_horizon(spec))
+    prefs = scripted_preferences(data, spec.labels, spec.segment_len, seed=spec.seed,
+                                 horizon=spec.teacher_horizon)
     prefs.save(path)
     return prefs
 
 
-def _score_row(spec: dict[str, Any], method: str, returns: list[float], wall: float,
+def _score_row(spec: RunSpec, method: str, returns: list[float], wall: float,
                refs: tuple[float, float] | None, **extra: Any) -> dict[str, Any]:
     import numpy as np
 
@@ -236,23 +264,23 @@ def _score_row(spec: dict[str, Any], method: str, returns: list[float], wall: fl
 
     mean, std = float(np.mean(returns)), float(np.std(returns))
     norm = normalized_score(mean, refs)
-    return {**{k: spec[k] for k in ("dataset", "seed", "steps", "labels", "variant", "preset",
-                                    "segment_len", "data")},
-            "horizon": teacher_horizon(spec),
+    return {**{k: getattr(spec, k) for k in ("dataset", "seed", "steps", "labels", "variant",
+                                             "preset", "segment_len", "data")},
+            "horizon": spec.teacher_horizon,
             "method": method, "score": mean, "score_std": std, "normalized": norm,
             "normalized_std": normalized_std(std, refs),
             "returns": [float(r) for r in returns], "wall_s": round(wall, 1),
-            "machine": spec["machine"], "date": spec["date"], "command": spec["command"],
+            "machine": spec.machine, "date": spec.date, "command": spec.command,
             **extra}
 
 
-def job_oppo(spec: dict[str, Any]) -> list[dict[str, Any]]:
+def job_oppo(spec: RunSpec) -> list[dict[str, Any]]:
     from oppo_sb import OPPOConfig
     from oppo_sb.analysis import context_use, plot_z_space, z_space
     from oppo_sb.datasets import as_trajectory_dataset
     from oppo_sb.envs.evaluation import evaluate_episodes, evaluate_returns
 
-    data = as_trajectory_dataset(f"minari:{spec['dataset']}")
+    data = as_trajectory_dataset(f"minari:{spec.dataset}")
     prefs = preferences_for(spec, data)
     config = OPPOConfig.from_dict(oppo_config(spec))
     env_id = data.env_spec.id
@@ -266,22 +294,22 @@ def job_oppo(spec: dict[str, Any]) -> list[dict[str, Any]]:
         extra["best_eval"] = progress["best"]
     if successes is not None:
         extra["success_rate"] = float(successes.mean())
-    rows = [_score_row(spec, spec["method"], returns.tolist(), wall, data.ref_scores, **extra)]
+    rows = [_score_row(spec, spec.method, returns.tolist(), wall, data.ref_scores, **extra)]
     rows += deployment_rows(spec, model, data, wall)
-    if spec["method"] == "oppo" and not spec["variant"]:
+    if spec.method == "oppo" and not spec.variant:
         best, worst = data.extreme_segments(config.context_len)
         for label, segment in (("oppo@z_high", best), ("oppo@z_low", worst)):
             with model.using_context(model.encode(segment)[0]):
                 returns = evaluate_returns(model, env_id, EVAL_EPISODES, EVAL_SEED,
                                            n_envs=EVAL_EPISODES)
             rows.append(_score_row(spec, label, returns.tolist(), wall, data.ref_scores))
-        if spec["seed"] == 0:
+        if spec.seed == 0:
             space = z_space(model, data, segments=1000, seed=0)
-            folder = Path(spec["figures"])
+            folder = Path(spec.figures)
             folder.mkdir(parents=True, exist_ok=True)
-            figure = folder / f"zspace-{slug(spec['dataset'])}-{run_tag(spec, seed=False)}.png"
+            figure = folder / f"zspace-{slug(spec.dataset)}-{spec.run_tag(seed=False)}.png"
             try:
-                plot_z_space(space, figure, title=f"{spec['dataset']}: z* among 1000 windows")
+                plot_z_space(space, figure, title=f"{spec.dataset}: z* among 1000 windows")
                 picture: str | None = str(figure.relative_to(HERE))
             except Exception as exc:  # matplotlib missing: keep the numbers
                 print(f"no figure: {exc}", file=sys.stderr)
@@ -294,7 +322,7 @@ def job_oppo(spec: dict[str, Any]) -> list[dict[str, Any]]:
     return rows
 
 
-def deployment_rows(spec: dict[str, Any], model: Any, data: Any, wall: float
+def deployment_rows(spec: RunSpec, model: Any, data: Any, wall: float
                     ) -> list[dict[str, Any]]:
     """The final policy deployed with z* rescaled to the dataset embeddings' norm and with
     the dataset embedding nearest to z* (``<method>@z*-rescaled``, ``<method>@z-nearest``)."""
@@ -306,12 +334,12 @@ def deployment_rows(spec: dict[str, Any], model: Any, data: Any, wall: float
         with model.using_context(z):
             returns = evaluate_returns(model, data.env_spec.id, EVAL_EPISODES, EVAL_SEED,
                                        n_envs=EVAL_EPISODES)
-        rows.append(_score_row(spec, f"{spec['method']}@{name}", returns.tolist(), wall,
+        rows.append(_score_row(spec, f"{spec.method}@{name}", returns.tolist(), wall,
                                data.ref_scores))
     return rows
 
 
-def train_resumably(spec: dict[str, Any], data: Any, prefs: Any, config: Any,
+def train_resumably(spec: RunSpec, data: Any, prefs: Any, config: Any,
                     env_id: str | None = None) -> tuple[Any, dict[str, Any]]:
     """Train an OPPO run in chunks of ``checkpoint_every`` steps, saving a checkpoint after
     each, so a run longer than one sitting finishes over several: a rerun resumes from the
@@ -324,7 +352,7 @@ def train_resumably(spec: dict[str, Any], data: Any, prefs: Any, config: Any,
     from oppo_sb.envs.evaluation import evaluate_returns
     from oppo_sb.training import train
 
-    final = final_model_file(spec)
+    final = spec.final_model_file
     progress_file = final.with_name(final.stem + ".progress.json")
     progress: dict[str, Any] = {"wall_s": 0.0, "step": 0, "best": None}
     if progress_file.exists():
@@ -339,7 +367,7 @@ def train_resumably(spec: dict[str, Any], data: Any, prefs: Any, config: Any,
     def record(model: Any, seconds: float) -> None:
         progress["wall_s"] = round(progress["wall_s"] + seconds, 1)
         progress["step"] = model.num_timesteps
-        if spec.get("track_best") and env_id is not None:
+        if spec.track_best and env_id is not None:
             returns = evaluate_returns(model, env_id, EVAL_EPISODES, EVAL_SEED,
                                        n_envs=EVAL_EPISODES)
             score = float(returns.mean())
@@ -349,26 +377,26 @@ def train_resumably(spec: dict[str, Any], data: Any, prefs: Any, config: Any,
                                     "normalized": normalized_score(score, data.ref_scores)}
         write_atomically(progress_file, json.dumps(progress))
 
-    model = train(data, prefs, config, spec["steps"], final, seed=spec["seed"], device="cpu",
-                  checkpoint_every=spec.get("checkpoint_every") or 0, after_chunk=record)
+    model = train(data, prefs, config, spec.steps, final, seed=spec.seed, device="cpu",
+                  checkpoint_every=spec.checkpoint_every or 0, after_chunk=record)
     return model, progress
 
 
-def job_d3rlpy(spec: dict[str, Any]) -> list[dict[str, Any]]:
+def job_d3rlpy(spec: RunSpec) -> list[dict[str, Any]]:
     from oppo_sb.datasets import load_minari, minari_ref_scores, resolve_dataset_id
 
     if not D3RLPY_PYTHON.exists():
         raise SystemExit("d3rlpy's environment is missing; create it with "
                          "'bash benchmarks/minari_consumers.sh <dataset id>'")
-    dataset_id = resolve_dataset_id(f"minari:{spec['dataset']}")
+    dataset_id = resolve_dataset_id(f"minari:{spec.dataset}")
     extra: dict[str, Any] = {}
     started = time.perf_counter()
-    if spec["method"] == "iql+rpsi":
+    if spec.method == "iql+rpsi":
         dataset_id, extra = relabelled(spec, dataset_id)
-    algo = spec["method"].split("+")[0]
-    cfg = oppo_config({**spec, "method": "oppo", "variant": ""})
+    algo = spec.method.split("+")[0]
+    cfg = oppo_config(dataclasses.replace(spec, method="oppo", variant=""))
     cmd = [str(D3RLPY_PYTHON), str(HERE / "d3rlpy_baselines.py"), algo, dataset_id,
-           "--seed", str(spec["seed"]), "--steps", str(spec["steps"]),
+           "--seed", str(spec.seed), "--steps", str(spec.steps),
            "--episodes", str(EVAL_EPISODES), "--eval-seed", str(EVAL_SEED),
            "--context-len", str(cfg.get("context_len", 20)),
            "--n-layer", str(cfg.get("n_layer", 3)), "--embed-dim", str(cfg.get("embed_dim", 128))]
@@ -378,31 +406,31 @@ def job_d3rlpy(spec: dict[str, Any]) -> list[dict[str, Any]]:
         tail = (done.stderr or done.stdout).strip().splitlines()[-1:]
         raise RuntimeError(f"{' '.join(cmd)} failed: {tail}")
     out = json.loads(lines[-1])
-    return [_score_row(spec, spec["method"], out["returns"], time.perf_counter() - started,
-                       minari_ref_scores(load_minari(spec["dataset"])),
+    return [_score_row(spec, spec.method, out["returns"], time.perf_counter() - started,
+                       minari_ref_scores(load_minari(spec.dataset)),
                        train_wall_s=out["train_wall_s"], d3rlpy=out["d3rlpy"],
                        target_return=out["target_return"], **extra)]
 
 
-def relabelled(spec: dict[str, Any], dataset_id: str) -> tuple[str, dict[str, Any]]:
+def relabelled(spec: RunSpec, dataset_id: str) -> tuple[str, dict[str, Any]]:
     """Fit the Bradley-Terry model on this run's labels and relabel the dataset (cached)."""
     from oppo_sb.datasets import as_trajectory_dataset, local_ids
     from oppo_sb.reward import RewardModel, relabel_with_preferences, relabelled_id
 
-    target = relabelled_id(dataset_id, f"rpsi-{label_tag(spec)}")
-    model_file = RUNS / slug(spec["dataset"]) / f"reward-{label_tag(spec)}.zip"
+    target = relabelled_id(dataset_id, f"rpsi-{spec.label_tag()}")
+    model_file = RUNS / slug(spec.dataset) / f"reward-{spec.label_tag()}.zip"
     if target in local_ids() and model_file.exists():
         return target, {"reward_model": RewardModel.load(model_file, device="cpu").metrics}
     prefs = preferences_for(spec, as_trajectory_dataset(f"minari:{dataset_id}"))
     _, _, metrics = relabel_with_preferences(
-        dataset_id, prefs, target, save_to=model_file, replace=True, seed=spec["seed"],
+        dataset_id, prefs, target, save_to=model_file, replace=True, seed=spec.seed,
         device="cpu", steps=REWARD_MODEL_STEPS)
     return target, {"reward_model": metrics}
 
 
-def run_job(spec: dict[str, Any]) -> list[dict[str, Any]]:
-    _threads(spec["threads"])
-    if spec["method"] in ("oppo", "oppo-a"):
+def run_job(spec: RunSpec) -> list[dict[str, Any]]:
+    _threads(spec.threads)
+    if spec.method in ("oppo", "oppo-a"):
         return job_oppo(spec)
     return job_d3rlpy(spec)
 
@@ -414,7 +442,7 @@ def command_run(args: argparse.Namespace) -> None:
         if method not in METHODS:
             raise SystemExit(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
     rows = load_results(args.results)
-    done = {run_key(r) for r in rows if r["method"] in METHODS}
+    done = {RunSpec.of(r).key for r in rows if r["method"] in METHODS}
     stamps = {d: data_stamp(d) for d in args.datasets.split(",")}
     for dataset, stamp in stamps.items():
         check_same_data(rows, dataset, stamp, args.results)
@@ -424,15 +452,12 @@ def command_run(args: argparse.Namespace) -> None:
             [int(s) for s in args.seeds.split(",")]):
         if variant and method != "oppo":
             continue
-        spec = {"method": method, "dataset": dataset, "seed": seed, "steps": args.steps,
-                "labels": labels, "variant": variant, "preset": args.preset,
-                "segment_len": args.segment_len, "horizon": args.horizon,
-                "data": stamps[dataset], "threads": args.threads,
-                "figures": str(figures_for(args.results)),
-                "checkpoint_every": args.checkpoint_every, "track_best": args.track_best,
-                "machine": machine(), "date": datetime.date.today().isoformat(),
-                "command": invocation()}
-        if run_key(spec) in done:
+        spec = RunSpec(method, dataset, seed, args.steps, labels, variant, args.preset,
+                       args.segment_len, args.horizon, stamps[dataset], args.threads,
+                       str(figures_for(args.results)), args.checkpoint_every,
+                       args.track_best, machine(), datetime.date.today().isoformat(),
+                       invocation())
+        if spec.key in done:
             print(f"skip {method} {dataset} seed {seed} (in {args.results})", flush=True)
             continue
         specs.append(spec)
@@ -443,14 +468,15 @@ def command_run(args: argparse.Namespace) -> None:
         sys.stdout.write(line + "\n")
         sys.stdout.flush()
 
-    def one(spec: dict[str, Any]) -> None:
-        label = f"{spec['method']} {spec['dataset']} seed {spec['seed']} labels " \
-                f"{spec['labels']} {spec['variant']}".strip()
+    def one(spec: RunSpec) -> None:
+        label = f"{spec.method} {spec.dataset} seed {spec.seed} labels " \
+                f"{spec.labels} {spec.variant}".strip()
         say(f"start {label}")
         started = time.perf_counter()
-        child = subprocess.run([sys.executable, __file__, "job", json.dumps(spec)],
+        child = subprocess.run([sys.executable, __file__, "job",
+                                json.dumps(dataclasses.asdict(spec))],
                                capture_output=True, text=True,
-                               env={**os.environ, "OMP_NUM_THREADS": str(spec["threads"])})
+                               env={**os.environ, "OMP_NUM_THREADS": str(spec.threads)})
         lines = [ln for ln in child.stdout.splitlines() if ln.startswith("[")]
         if child.returncode != 0 or not lines:
             tail = child.stderr.strip().splitlines()[-3:]
@@ -479,25 +505,27 @@ def command_deploy(args: argparse.Namespace) -> None:
 
     torch.set_num_threads(args.threads)
     rows = load_results(args.results)
-    have = {run_key({**r, "method": r["method"].split("@")[0]}) for r in rows
+    have = {RunSpec.of({**r, "method": r["method"].split("@")[0]}).key for r in rows
             if r["method"].endswith("@z-nearest")}
-    todo = [r for r in rows if r["method"] in ("oppo", "oppo-a") and run_key(r) not in have
-            and final_model_file(r).exists()]
+    todo = [RunSpec.of(r) for r in rows if r["method"] in ("oppo", "oppo-a")
+            and RunSpec.of(r).key not in have and RunSpec.of(r).final_model_file.exists()]
     data: dict[str, Any] = {}
-    for row in todo:
-        if row["dataset"] not in data:
-            data[row["dataset"]] = as_trajectory_dataset(f"minari:{row['dataset']}")
-        model = OPPO.load(final_model_file(row), device="cpu")
-        made = {**row, "command": invocation(), "date": datetime.date.today().isoformat()}
-        added = deployment_rows(made, model, data[row["dataset"]], row["wall_s"])
+    walls = {RunSpec.of(r).key: r["wall_s"] for r in rows}
+    for run in todo:
+        if run.dataset not in data:
+            data[run.dataset] = as_trajectory_dataset(f"minari:{run.dataset}")
+        model = OPPO.load(run.final_model_file, device="cpu")
+        made = dataclasses.replace(run, command=invocation(),
+                                   date=datetime.date.today().isoformat())
+        added = deployment_rows(made, model, data[run.dataset], walls[run.key])
         append_results(added, args.results)
-        print(f"{row['method']} {row['dataset']} seed {row['seed']} {row['variant']}: " + ", ".join(
+        print(f"{run.method} {run.dataset} seed {run.seed} {run.variant}: " + ", ".join(
             f"{r['method']} {r['normalized']:.1f}" for r in added), flush=True)
     print(f"{len(todo)} runs deployed", flush=True)
 
 
 def command_job(args: argparse.Namespace) -> None:
-    print(json.dumps(run_job(json.loads(args.spec))))
+    print(json.dumps(run_job(RunSpec(**json.loads(args.spec)))))
 
 
 def main() -> None:

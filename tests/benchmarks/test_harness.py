@@ -36,7 +36,7 @@ def test_results_append_and_skip(tmp_path, monkeypatch):
     harness.append_results([_row("oppo", 1, 60.0)], results)
     loaded = harness.load_results(results)
     assert loaded == [*rows, _row("oppo", 1, 60.0)]
-    assert harness.run_key(_row("oppo", 1, 0.0)) in {harness.run_key(r) for r in loaded}
+    assert key(_row("oppo", 1, 0.0)) in {key(r) for r in loaded}
 
 
 def test_rows_of_another_build_of_a_dataset_are_not_mixed(tmp_path, monkeypatch):
@@ -81,33 +81,51 @@ def test_an_unknown_dataset_is_one_line(tmp_path, monkeypatch):
     assert not (tmp_path / "r.jsonl").exists()
 
 
+def key(row):
+    return harness.RunSpec.of(row).key
+
+
+def tag(row, seed=True):
+    return harness.RunSpec.of(row).label_tag(seed)
+
+
 def test_segment_length_separates_runs_and_label_files():
     default, longer = _row("oppo", 0, 0.0), {**_row("oppo", 0, 0.0), "segment_len": 50}
-    assert harness.run_key(default) == harness.run_key({**default, "segment_len": 20})
-    assert harness.run_key(default) != harness.run_key(longer)
-    assert harness.label_tag(default) == "l1000-s0"  # the files earlier runs wrote
-    assert harness.label_tag(longer) == "l1000-s0-k50"
-    assert harness.label_tag(longer, seed=False) == "l1000-k50"  # z-space figures (seed 0)
+    assert key(default) == key({**default, "segment_len": 20})
+    assert key(default) != key(longer)
+    assert tag(default) == "l1000-s0"  # the files earlier runs wrote
+    assert tag(longer) == "l1000-s0-k50"
+    assert tag(longer, seed=False) == "l1000-k50"  # z-space figures (seed 0)
 
 
 def test_the_teachers_horizon_separates_runs_and_label_files():
     default = _row("oppo", 0, 0.0)
-    assert harness.run_key(default) == harness.run_key({**default, "horizon": None}) \
-        == harness.run_key({**default, "horizon": 20})  # rows from before the option
+    assert key(default) == key({**default, "horizon": None}) \
+        == key({**default, "horizon": 20})  # rows from before the option
     far = {**default, "horizon": 200}
-    assert harness.run_key(far) != harness.run_key(default)
-    assert harness.label_tag(far) == "l1000-s0-h200" and harness.label_tag(default) == "l1000-s0"
+    assert key(far) != key(default)
+    assert tag(far) == "l1000-s0-h200" and tag(default) == "l1000-s0"
+
+
+def test_a_spec_round_trips_through_the_job_command_line():
+    import dataclasses
+    import json
+
+    spec = harness.RunSpec.of({**_row("oppo", 2, 0.0), "track_best": True, "horizon": 200})
+    assert harness.RunSpec(**json.loads(json.dumps(dataclasses.asdict(spec)))) == spec
+    assert spec.final_model_file.name == "oppo-l1000-s2-h200-1000-cpu.zip"
 
 
 def test_config_layers_paper_preset_variant_and_budget():
-    spec = {"dataset": "hopper-medium", "preset": "cpu", "steps": 1000, "method": "oppo-a",
-            "variant": "z_dim=8,margin=2.0"}
+    import dataclasses
+
+    spec = harness.RunSpec("oppo-a", "hopper-medium", 0, 1000, 1000, "z_dim=8,margin=2.0")
     cfg = harness.oppo_config(spec)
     assert cfg["embed_dim"] == 64 and cfg["n_layer"] == 2  # the preset
     assert cfg["alpha"] == 0.0 and cfg["z_dim"] == 8 and cfg["margin"] == 2.0
     assert cfg["warmup_steps"] == 100 and cfg["learning_rate"] == 1e-4  # paper value kept
-    paper = harness.oppo_config({**spec, "preset": "paper", "steps": 10**6, "method": "oppo",
-                                 "variant": ""})
+    paper = harness.oppo_config(dataclasses.replace(spec, preset="paper", steps=10**6,
+                                                    method="oppo", variant=""))
     assert paper["embed_dim"] == 128 and paper["warmup_steps"] == 10_000
 
 
@@ -193,8 +211,8 @@ def test_deploy_adds_the_deployment_rows_of_saved_runs(tmp_path, monkeypatch, tr
     extra = {"segment_len": 5, "data": {}, "date": "today", "wall_s": 1.0, "horizon": 5}
     old, other = {**_row("oppo", 0, 50.0), **extra}, {**_row("bc", 0, 30.0), **extra}
     missing = {**_row("oppo", 2, 45.0), **extra}  # its model is gone: left as it is
-    harness.final_model_file(old).parent.mkdir(parents=True)
-    trained.save(harness.final_model_file(old))
+    harness.RunSpec.of(old).final_model_file.parent.mkdir(parents=True)
+    trained.save(harness.RunSpec.of(old).final_model_file)
     results = tmp_path / "r.jsonl"
     harness.append_results([old, other, missing], results)
     harness.command_deploy(argparse.Namespace(threads=1, results=results))
@@ -226,9 +244,9 @@ def test_deployment_contexts_are_z_star_sized_and_a_real_embedding(trained, data
 
 
 def _spec(**changes):
-    return {"method": "oppo", "dataset": "pointgoal-mixed", "seed": 0, "steps": 30,
-            "labels": 60, "variant": "", "preset": "cpu", "segment_len": 5,
-            "checkpoint_every": 10, **changes}
+    return harness.RunSpec(**{"method": "oppo", "dataset": "pointgoal-mixed", "seed": 0,
+                              "steps": 30, "labels": 60, "variant": "", "preset": "cpu",
+                              "segment_len": 5, "checkpoint_every": 10, **changes})
 
 
 def test_an_interrupted_oppo_run_resumes_bit_exact_from_its_checkpoint(
@@ -252,7 +270,7 @@ def test_an_interrupted_oppo_run_resumes_bit_exact_from_its_checkpoint(
     monkeypatch.setattr(OPPO, "learn", interrupted)
     with pytest.raises(KeyboardInterrupt):
         harness.train_resumably(_spec(), dataset, prefs, TINY)
-    final = harness.final_model_file(_spec())
+    final = _spec().final_model_file
     checkpoint = final.with_name(final.stem + ".ckpt.zip")
     assert not final.exists() and OPPO.load(checkpoint).num_timesteps == 20
     monkeypatch.setattr(OPPO, "learn", learn)
