@@ -78,8 +78,8 @@ def data_stamp(dataset: str) -> dict[str, Any]:
     halfcheetah episode always lasts 1000 steps), hence the mean return as well."""
     import numpy as np
 
-    from oppo_sb.datasets import load_minari
     from oppo_sb.errors import OPPOError
+    from oppo_sb.minari_io import load_minari
 
     try:
         data = load_minari(dataset)
@@ -260,7 +260,7 @@ def _score_row(spec: RunSpec, method: str, returns: list[float], wall: float,
                refs: tuple[float, float] | None, **extra: Any) -> dict[str, Any]:
     import numpy as np
 
-    from oppo_sb.datasets import normalized_score, normalized_std
+    from oppo_sb.minari_io import normalized_score, normalized_std
 
     mean, std = float(np.mean(returns)), float(np.std(returns))
     norm = normalized_score(mean, refs)
@@ -277,8 +277,8 @@ def _score_row(spec: RunSpec, method: str, returns: list[float], wall: float,
 def job_oppo(spec: RunSpec) -> list[dict[str, Any]]:
     from oppo_sb import OPPOConfig
     from oppo_sb.analysis import context_use, plot_z_space, z_space
-    from oppo_sb.datasets import as_trajectory_dataset
     from oppo_sb.envs.evaluation import evaluate_episodes, evaluate_returns
+    from oppo_sb.minari_io import as_trajectory_dataset
 
     data = as_trajectory_dataset(f"minari:{spec.dataset}")
     prefs = preferences_for(spec, data)
@@ -348,8 +348,8 @@ def train_resumably(spec: RunSpec, data: Any, prefs: Any, config: Any,
     code reports that best-so-far figure; it is optimistic: the best of many noisy
     evaluations). Returns the final model and {"wall_s", "step", "best"}."""
     from oppo_sb import OPPO
-    from oppo_sb.datasets import normalized_score
     from oppo_sb.envs.evaluation import evaluate_returns
+    from oppo_sb.minari_io import normalized_score
     from oppo_sb.training import train
 
     final = spec.final_model_file
@@ -383,7 +383,7 @@ def train_resumably(spec: RunSpec, data: Any, prefs: Any, config: Any,
 
 
 def job_d3rlpy(spec: RunSpec) -> list[dict[str, Any]]:
-    from oppo_sb.datasets import load_minari, minari_ref_scores, resolve_dataset_id
+    from oppo_sb.minari_io import load_minari, minari_ref_scores, resolve_dataset_id
 
     if not D3RLPY_PYTHON.exists():
         raise SystemExit("d3rlpy's environment is missing; create it with "
@@ -414,7 +414,7 @@ def job_d3rlpy(spec: RunSpec) -> list[dict[str, Any]]:
 
 def relabelled(spec: RunSpec, dataset_id: str) -> tuple[str, dict[str, Any]]:
     """Fit the Bradley-Terry model on this run's labels and relabel the dataset (cached)."""
-    from oppo_sb.datasets import as_trajectory_dataset, local_ids
+    from oppo_sb.minari_io import as_trajectory_dataset, local_ids
     from oppo_sb.reward import RewardModel, relabel_with_preferences, relabelled_id
 
     target = relabelled_id(dataset_id, f"rpsi-{spec.label_tag()}")
@@ -501,7 +501,7 @@ def command_deploy(args: argparse.Namespace) -> None:
     import torch
 
     from oppo_sb import OPPO
-    from oppo_sb.datasets import as_trajectory_dataset
+    from oppo_sb.minari_io import as_trajectory_dataset
 
     torch.set_num_threads(args.threads)
     rows = load_results(args.results)

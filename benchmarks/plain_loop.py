@@ -19,7 +19,7 @@ import gymnasium as gym
 import numpy as np
 
 from oppo_sb import OPPO, OPPOConfig, scripted_preferences
-from oppo_sb.datasets import as_trajectory_dataset
+from oppo_sb.minari_io import as_trajectory_dataset
 
 
 def play(model: OPPO, env_id: str, episodes: int, seed: int, way: str

@@ -148,7 +148,7 @@ def _load_config(path: Path | None, overrides: dict[str, Any],
 
 # --------------------------------------------------------------------------------- helpers
 def _dataset(spec: str) -> Any:
-    from oppo_sb.datasets import as_trajectory_dataset
+    from oppo_sb.minari_io import as_trajectory_dataset
 
     return as_trajectory_dataset(spec)
 
@@ -175,7 +175,7 @@ def _evaluate(model: Any, env_id: str, episodes: int, seed: int) -> tuple[float,
 def _score_line(label: str, mean: float, std: float | None,
                 refs: tuple[float, float] | None) -> str:
     """``label  return mean +- std  normalised ...``; no spread for single figures."""
-    from oppo_sb.datasets import normalized_score, normalized_std
+    from oppo_sb.minari_io import normalized_score, normalized_std
 
     spread = f" +- {std:7.1f}" if std is not None else " " * 11
     line = f"{label:<22} return {mean:9.1f}{spread}"
@@ -482,7 +482,7 @@ BUDGET = Budget()
 @friendly
 def datasets_list() -> None:
     """Show local Minari datasets: id, episodes, steps, return range."""
-    from oppo_sb.datasets import local_ids, local_summary
+    from oppo_sb.minari_io import local_ids, local_summary
 
     table = Table("id", "episodes", "steps", "return min", "return max")
     for dataset_id in local_ids():
@@ -517,8 +517,8 @@ def datasets_build(
     n_envs: int = typer.Option(BUDGET.n_envs, help="Training envs stepped together."),
 ) -> None:
     """Build D4RL-style datasets locally (an SB3 behaviour policy trained to 'medium')."""
-    from oppo_sb.datasets import TASKS, parse_alias
     from oppo_sb.envs.build import Builder
+    from oppo_sb.minari_io import TASKS, parse_alias
 
     _check_counts(("--seed", seed, 0))
     alias = parse_alias(target.removeprefix("minari:"))

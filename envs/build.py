@@ -28,8 +28,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from oppo_sb.datasets import TASKS, Task, check_new_id, local_id, write_minari
 from oppo_sb.errors import OPPOError
+from oppo_sb.minari_io import TASKS, Task, check_new_id, local_id, write_minari
 from oppo_sb.save_util import atomic_bytes, read_json
 
 ALGORITHMS = ("ppo", "sac")
@@ -213,7 +213,7 @@ def one_torch_thread() -> Iterator[None]:
 class Builder:
     """Trains the behaviour policy and writes the datasets of one task.
 
-    :param task: a key of ``oppo_sb.datasets.TASKS`` or a :class:`Task`
+    :param task: a key of ``oppo_sb.minari_io.TASKS`` or a :class:`Task`
     :param budget: step budgets and SAC sizes
     :param seed: seeds SAC, the environments and the rollouts
     :param workdir: checkpoint folder (default ``~/.cache/oppo-sb/build/<task>-seed<seed>``)

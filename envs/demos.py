@@ -124,7 +124,7 @@ def record_demos(task: str, episodes: int, proficiency: str = "proficient", seed
     episode's success and operator noise), which the dataset's description also holds."""
     import gymnasium as gym
 
-    from oppo_sb.datasets import check_new_id, write_minari
+    from oppo_sb.minari_io import check_new_id, write_minari
 
     dataset_id = dataset_id or f"oppo-sb/{task.lower()}/{proficiency}-v0"
     check_new_id(dataset_id)  # before minutes of simulation, not after

@@ -19,9 +19,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from oppo_sb.datasets import write_minari
 from oppo_sb.envs.manipulation import OBS_KEYS, OBS_SIZES, TASKS
 from oppo_sb.errors import OPPOError
+from oppo_sb.minari_io import write_minari
 
 ENV_NAMES = {robosuite_name: ours for ours, robosuite_name in TASKS.items()}
 

@@ -15,7 +15,7 @@ import gymnasium as gym
 import numpy as np
 
 from oppo_sb.data import TrajectoryDataset
-from oppo_sb.datasets import TASKS
+from oppo_sb.minari_io import TASKS
 
 GOAL = np.array([0.6, 0.6], dtype=np.float32)
 HORIZON = 40

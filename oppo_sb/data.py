@@ -1,4 +1,4 @@
-"""Trajectory data: episodes as arrays, window and segment sampling (Minari: oppo_sb.datasets).
+"""Trajectory data: episodes as arrays, window and segment sampling (Minari: oppo_sb.minari_io).
 
 Episodes are stored concatenated (one array per field plus offsets) so a 1M-step dataset
 costs only its raw size. Rewards are kept for scripted teachers and evaluation; nothing in
@@ -106,8 +106,8 @@ class TrajectoryDataset:
 
     @classmethod
     def from_minari(cls, dataset: Any) -> TrajectoryDataset:
-        """Read a ``minari.MinariDataset`` (see :func:`oppo_sb.datasets.read_minari`)."""
-        from oppo_sb.datasets import read_minari
+        """Read a ``minari.MinariDataset`` (see :func:`oppo_sb.minari_io.read_minari`)."""
+        from oppo_sb.minari_io import read_minari
 
         return read_minari(dataset)
 

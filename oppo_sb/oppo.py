@@ -32,10 +32,10 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from oppo_sb import __version__
 from oppo_sb.config import OPPOConfig
 from oppo_sb.data import Batch, TrajectoryDataset
-from oppo_sb.datasets import as_trajectory_dataset
 from oppo_sb.device import autocast, resolve_device, resolve_precision
 from oppo_sb.errors import OPPOError
 from oppo_sb.history import ContextBuffer
+from oppo_sb.minari_io import as_trajectory_dataset
 from oppo_sb.nets import ContextPolicy, HindsightEncoder
 from oppo_sb.preferences import PreferenceSet, as_preference_set
 from oppo_sb.save_util import (

@@ -20,15 +20,15 @@ from torch import nn
 
 from oppo_sb import __version__
 from oppo_sb.data import TrajectoryDataset
-from oppo_sb.datasets import (
+from oppo_sb.device import resolve_device
+from oppo_sb.errors import OPPOError
+from oppo_sb.minari_io import (
     as_trajectory_dataset,
     load_minari,
     minari_env_spec,
     minari_ref_scores,
     write_minari,
 )
-from oppo_sb.device import resolve_device
-from oppo_sb.errors import OPPOError
 from oppo_sb.preferences import PreferenceSet, as_preference_set
 from oppo_sb.save_util import (
     Field,
@@ -264,7 +264,7 @@ def relabel_with_preferences(dataset: str, preferences: Any, output_id: str | No
     training, or with ``replace`` deleted once the new rewards are ready. ``fit`` goes to
     :meth:`RewardModel.fit`. Returns the model, the new MinariDataset and the fit's metrics
     (empty for a given model)."""
-    from oppo_sb.datasets import check_new_id, delete_local, read_minari
+    from oppo_sb.minari_io import check_new_id, delete_local, read_minari
 
     source = load_minari(dataset)
     output_id = output_id or relabelled_id(source.id)

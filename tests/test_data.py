@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 
 from oppo_sb import OPPOError, TrajectoryDataset
-from oppo_sb.datasets import as_trajectory_dataset, load_minari, write_minari
 from oppo_sb.envs.toy import behaviour_episodes
+from oppo_sb.minari_io import as_trajectory_dataset, load_minari, write_minari
 
 
 def _episodes(lengths, obs_dim=3):

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from oppo_sb import OPPO, OPPOError, scripted_preferences
-from oppo_sb.datasets import as_trajectory_dataset, write_minari
 from oppo_sb.envs import toy_dataset
 from oppo_sb.envs.toy import behaviour_episodes
+from oppo_sb.minari_io import as_trajectory_dataset, write_minari
 from oppo_sb.reward import RewardModel, relabelled_id
 
 

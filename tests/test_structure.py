@@ -17,12 +17,12 @@ def imported_modules(path: Path) -> set[str]:
     return names
 
 
-def test_minari_is_reached_only_through_oppo_sb_datasets():
+def test_minari_is_reached_only_through_oppo_sb_minari_io():
     sources = [p for folder in ("oppo_sb", "envs", "cli") for p in (ROOT / folder).rglob("*.py")]
     sources.append(ROOT / "benchmarks" / "harness.py")  # d3rlpy_baselines.py runs apart
     users = [p.relative_to(ROOT).as_posix() for p in sources
              if any(m == "minari" or m.startswith("minari.") for m in imported_modules(p))]
-    assert users == ["oppo_sb/datasets.py"]
+    assert users == ["oppo_sb/minari_io.py"]
 
 
 def test_the_library_never_imports_the_envs_package():

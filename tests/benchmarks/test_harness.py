@@ -57,7 +57,7 @@ def test_each_results_file_keeps_its_own_figures(tmp_path):
 
 
 def test_a_dataset_stamp_counts_and_averages_its_episodes(monkeypatch):
-    import oppo_sb.datasets
+    import oppo_sb.minari_io
 
     class Episode:
         def __init__(self, rewards):
@@ -69,7 +69,7 @@ def test_a_dataset_stamp_counts_and_averages_its_episodes(monkeypatch):
         def iterate_episodes(self):
             return iter([Episode([1.0, 2.0]), Episode([3.0, 4.0, 5.04])])
 
-    monkeypatch.setattr(oppo_sb.datasets, "load_minari", lambda spec: Data())
+    monkeypatch.setattr(oppo_sb.minari_io, "load_minari", lambda spec: Data())
     assert harness.data_stamp("x") == {"episodes": 2, "steps": 5, "return_mean": 7.5}
 
 
@@ -204,10 +204,10 @@ def test_deploy_adds_the_deployment_rows_of_saved_runs(tmp_path, monkeypatch, tr
                                                        dataset):
     import argparse
 
-    import oppo_sb.datasets
+    import oppo_sb.minari_io
 
     monkeypatch.setattr(harness, "RUNS", tmp_path / "runs")
-    monkeypatch.setattr(oppo_sb.datasets, "as_trajectory_dataset", lambda spec: dataset)
+    monkeypatch.setattr(oppo_sb.minari_io, "as_trajectory_dataset", lambda spec: dataset)
     extra = {"segment_len": 5, "data": {}, "date": "today", "wall_s": 1.0, "horizon": 5}
     old, other = {**_row("oppo", 0, 50.0), **extra}, {**_row("bc", 0, 30.0), **extra}
     missing = {**_row("oppo", 2, 45.0), **extra}  # its model is gone: left as it is

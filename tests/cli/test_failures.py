@@ -11,8 +11,8 @@ import pytest
 from typer.testing import CliRunner
 
 from oppo_sb.cli.main import app
-from oppo_sb.datasets import write_minari
 from oppo_sb.envs.toy import behaviour_episodes
+from oppo_sb.minari_io import write_minari
 
 runner = CliRunner()
 DATASET = "minari:oppo-sb/pointgoal/medium-v0"

@@ -143,7 +143,7 @@ def test_a_budget_too_small_for_medium(tmp_path, monkeypatch):
 
 
 def test_unknown_task_and_env(tmp_path):
-    from oppo_sb.datasets import Task
+    from oppo_sb.minari_io import Task
     with pytest.raises(OPPOError, match="unknown task 'ant'"):
         Builder("ant")
     with pytest.raises(OPPOError, match="not available"):

@@ -110,8 +110,8 @@ def test_lift_end_to_end_through_the_cli(tmp_path, minari_store):
 
 
 def test_demos_refuse_an_existing_id_before_simulating(minari_store, monkeypatch):
-    from oppo_sb.datasets import write_minari
     from oppo_sb.envs.demos import record_demos
+    from oppo_sb.minari_io import write_minari
 
     write_minari("oppo-sb/lift/taken-v0", [np.zeros((2, 2))], [np.zeros((1, 2))], [np.zeros(1)],
                  env="oppo_sb/PointGoal-v0")

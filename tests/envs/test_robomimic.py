@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from oppo_sb import OPPOError
-from oppo_sb.datasets import as_trajectory_dataset
 from oppo_sb.envs.manipulation import OBS_KEYS
 from oppo_sb.envs.robomimic import import_robomimic
+from oppo_sb.minari_io import as_trajectory_dataset
 
 SIZES = {"object": 10, "robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2}
 
