@@ -378,9 +378,8 @@ def label(
                   f", i preferred {np.mean(y == 0):.0%}, ties {np.mean(y == 0.5):.0%}).")
 
 
-@app.command()
 @friendly
-def convert(
+def import_labels(
     source: Path = typer.Argument(..., help="A Preference Transformer label folder, a "
                                   "Uni-RLHF-style .pkl / .npz label file, or an imitation "
                                   "PreferenceDataset pickle (detected by its content)."),
@@ -391,7 +390,7 @@ def convert(
     output: Path = typer.Option(..., "--output", "-o", help="Folder (or .zip) to write."),
 ) -> None:
     """Import human labels (Preference Transformer, Uni-RLHF, imitation) into oppo-prefs."""
-    from oppo_sb.convert import (
+    from oppo_sb.label_import import (
         from_global_indices,
         from_imitation,
         is_imitation_file,
@@ -414,6 +413,10 @@ def convert(
     path = prefs.save(output)
     console.print(f"Wrote {len(prefs)} pairs from {source} to {path}.")
 
+
+
+app.command("import-labels")(import_labels)
+app.command("convert", hidden=True)(import_labels)  # its first name, kept for old scripts
 
 @app.command()
 @friendly

@@ -153,14 +153,14 @@ def test_relabel_trains_a_reward_model_then_reuses_it(tmp_path, store):
     assert both.exit_code == 2 and "either --preferences" in both.stderr
 
 
-def test_convert_a_preference_transformer_folder(tmp_path, store):
+def test_import_labels_from_a_preference_transformer_folder(tmp_path, store):
     import pickle
     folder = tmp_path / "pt"
     folder.mkdir()
     (folder / "indices_num2").write_bytes(pickle.dumps(np.array([0, 45])))
     (folder / "indices_2_num2").write_bytes(pickle.dumps(np.array([90, 3])))
     (folder / "label_human").write_bytes(pickle.dumps([1, -1]))
-    out = invoke("convert", folder, "--dataset", "minari:pointgoal-medium", "--length", "5",
+    out = invoke("import-labels", folder, "--dataset", "minari:pointgoal-medium", "--length", "5",
                  "-o", tmp_path / "prefs")
     assert out.exit_code == 0, out.output
     from oppo_sb.preferences import PreferenceSet
@@ -183,7 +183,7 @@ def test_usage_errors_from_the_script_are_one_line(args, message):
     assert len(out.stderr.strip().splitlines()) == 1
 
 
-def test_convert_needs_a_length_for_index_labels(tmp_path, store):
+def test_the_old_convert_name_still_imports_and_needs_a_length(tmp_path, store):
     np.savez(tmp_path / "l.npz", indices_1=np.array([0]), indices_2=np.array([1]),
              human_label=np.array([1]))
     out = runner.invoke(app, ["convert", str(tmp_path / "l.npz"), "-d",

@@ -71,7 +71,7 @@ LATE_FAILURES = {
                                    "--context-len", "4"], "exceed max_segment_len=4"),
     "label too long segments": (["label", DATASET, "--segment-len", "500", "-o",
                                  "{root}/prefs"], "no episode has 500 steps"),
-    "convert out of range": (["convert", "{root}/labels.npz", "-d", DATASET, "--length",
+    "import-labels out of range": (["import-labels", "{root}/labels.npz", "-d", DATASET, "--length",
                               "4000", "-o", "{root}/prefs"], "4000"),
     "relabel, preferences of another dataset": (
         ["relabel", DATASET, "-p", "{root}/other.zip", "--steps", "2", "--save-model",

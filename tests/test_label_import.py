@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from oppo_sb import OPPOError
-from oppo_sb.convert import from_global_indices, read_label_file, safe_unpickle
+from oppo_sb.label_import import from_global_indices, read_label_file, safe_unpickle
 
 
 def _pt_folder(path, first, second, labels):
@@ -111,7 +111,7 @@ def _imitation_pickle(path, dataset, pairs, preferences):
 
 
 def test_imitation_preference_dataset(dataset, tmp_path):
-    from oppo_sb.convert import from_imitation
+    from oppo_sb.label_import import from_imitation
     _imitation_pickle(tmp_path / "prefs.pkl", dataset,
                       [((1, 4, 6), (3, 0, 6)), ((7, 20, 6), (2, 33, 6))], [1.0, 0.0])
     prefs = from_imitation(dataset, tmp_path / "prefs.pkl")
@@ -122,7 +122,7 @@ def test_imitation_preference_dataset(dataset, tmp_path):
 
 
 def test_imitation_fragment_from_another_dataset(dataset, tmp_path):
-    from oppo_sb.convert import from_imitation
+    from oppo_sb.label_import import from_imitation
     _imitation_pickle(tmp_path / "prefs.pkl", dataset, [((1, 4, 6), (3, 0, 6))], [1.0])
     other = type(dataset)([o + 1.0 for o in np.split(dataset.observations,
                                                      dataset.offsets[1:-1])],
