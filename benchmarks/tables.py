@@ -275,4 +275,6 @@ def write_tables(rows: list[dict[str, Any]], path: Path,
     notes = path.with_name(f"{path.stem}_NOTES.md")  # RESULTS.md reads RESULTS_NOTES.md
     if notes.exists():
         lines.extend(["## Reading these numbers", "", notes.read_text().strip(), ""])
-    path.write_text("\n".join(lines))
+    from oppo_sb.save_util import atomic_bytes
+
+    atomic_bytes(path, "\n".join(lines).encode())
