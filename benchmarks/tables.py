@@ -125,8 +125,7 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str,
               "close to shuffled means the actions barely depend on z, so no context can "
               "steer the policy; z* well above shuffled means z* lies where the policy saw no "
               "embedding.")
-    deployed = [r for r in rows if "@z" in r["method"] and r["method"].split("@")[0] in (
-        "oppo", "oppo-a")]
+    deployed = [r for r in rows if r["method"].split("@")[-1] in ("z*-rescaled", "z-nearest")]
     if deployed:
         keys = sorted({(r["dataset"], r["method"].split("@")[0], r["labels"], r["variant"])
                        for r in deployed})

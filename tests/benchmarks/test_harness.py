@@ -227,6 +227,8 @@ def test_deploy_adds_the_deployment_rows_of_saved_runs(tmp_path, monkeypatch, tr
     out = tmp_path / "RESULTS.md"
     tables.write_tables(rows, out)
     assert "(g) Where to deploy" in out.read_text()
+    tables.write_tables([*rows[:3], {**rows[0], "method": "oppo@z_high"}], out)
+    assert "(g) Where to deploy" not in out.read_text()  # z_high / z_low are table (b)
 
 
 def test_deployment_contexts_are_z_star_sized_and_a_real_embedding(trained, dataset):
