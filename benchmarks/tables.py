@@ -67,8 +67,10 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str,
         if note:
             out.extend([note, ""])
         out.extend(markdown(header, body))
-        out.extend(["", "Reproduce (each row's own command is in the results file):", "",
-                    f"    {reproduce(used, results)}", ""])
+        out.append("")
+        if used:
+            out.extend(["Reproduce (each row's own command is in the results file):", "",
+                        f"    {reproduce(used, results)}", ""])
 
     used = [r for r in base if r["method"] in COMPARISON]
     block("(a) OPPO against offline RL on true rewards and the two-step pipeline",
@@ -141,6 +143,17 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str,
               "context the policy was trained on), and the dataset embedding nearest to z*. "
               "Rows made after training by `python benchmarks/harness.py deploy` carry its "
               "command.")
+    tracked = [r for r in rows if r.get("best_eval")]
+    if tracked:
+        block("(h) Final policy against the best evaluation seen during training",
+              ["dataset", "method", "labels", "variant", "seed", "final", "best (step)"],
+              [[r["dataset"], NAMES.get(r["method"], r["method"]), str(r["labels"]),
+                r["variant"] or "-", str(r["seed"]), f"{r['normalized']:.1f}",
+                f"{r['best_eval']['normalized']:.1f} ({r['best_eval']['step']})"]
+               for r in tracked], tracked,
+              "Runs with `--track-best` evaluate every checkpoint; the best of those noisy "
+              "evaluations is optimistic (the public code reports it), the final policy is "
+              "what the other tables show.")
     spaces = [r for r in rows if r["method"] == "zspace"]
     if spaces:
         out.extend(["### z-space: where z* sits among 1000 dataset windows (seed 0)", "",

@@ -317,3 +317,13 @@ def test_the_summary_marks_each_claim_at_its_longest_budget(tmp_path):
     assert text.index("## Summary") < text.index("## Budget")
     assert "    python benchmarks/harness.py run --datasets hopper-medium --methods oppo,oppo-a " \
         "--seeds 0,1 --steps 1000 --preset cpu\n" in text  # one reproduce line per table
+
+
+def test_tracked_runs_show_final_and_best_apart(tmp_path):
+    row = {**_row("oppo", 0, 20.0, variant="alpha=0.05"), "steps": 30000,
+           "best_eval": {"step": 1000, "score": 999.0, "normalized": 31.3}}
+    out = tmp_path / "RESULTS.md"
+    tables.write_tables([row], out)
+    text = out.read_text()
+    assert "| hopper-medium | OPPO | 1000 | alpha=0.05 | 0 | 20.0 | 31.3 (1000) |" in text
+    assert "--datasets  " not in text  # tables without rows print no reproduce line
