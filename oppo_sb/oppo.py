@@ -38,16 +38,7 @@ from oppo_sb.history import ContextBuffer
 from oppo_sb.minari_io import as_trajectory_dataset
 from oppo_sb.nets import ContextPolicy, HindsightEncoder
 from oppo_sb.preferences import PreferenceSet, as_preference_set
-from oppo_sb.save_util import (
-    Field,
-    apply_fields,
-    check_finite,
-    dump_fields,
-    model_path,
-    read_fields,
-    read_model,
-    write_model,
-)
+from oppo_sb.save_util import Field, apply_fields, dump_fields, read_declared, write_model
 
 FILE_FIELDS = (
     Field("config", "config"), Field("observation_space", "box"),
@@ -610,10 +601,7 @@ class OPPO:
              precision: str = "auto", **kwargs: Any) -> OPPO:
         """Read a model written by :meth:`save` (no pickle is involved). ``device`` and
         ``precision`` are chosen for this machine, whatever the model was trained with."""
-        data, weights, optimizer = read_model(path)
-        source = model_path(path)
-        check_finite(weights, source)
-        values = read_fields(data, FILE_FIELDS, source)
+        values, weights, optimizer, source = read_declared(path, FILE_FIELDS)
         model = cls(values["observation_space"], values["action_space"], values["config"],
                     seed=values["seed"], device=device, precision=precision, **kwargs)
         try:

@@ -30,16 +30,7 @@ from oppo_sb.minari_io import (
     write_minari,
 )
 from oppo_sb.preferences import PreferenceSet, as_preference_set
-from oppo_sb.save_util import (
-    Field,
-    apply_fields,
-    check_finite,
-    dump_fields,
-    model_path,
-    read_fields,
-    read_model,
-    write_model,
-)
+from oppo_sb.save_util import Field, apply_fields, dump_fields, read_declared, write_model
 
 SCALINGS = ("minmax", "standard", "none")
 FILE_FIELDS = (
@@ -230,10 +221,7 @@ class RewardModel:
 
     @classmethod
     def load(cls, path: str | Path, device: str = "auto") -> RewardModel:
-        data, weights, _ = read_model(path, kind="reward_model")
-        source = model_path(path)
-        check_finite(weights, source)
-        values = read_fields(data, FILE_FIELDS, source)
+        values, weights, _, source = read_declared(path, FILE_FIELDS, kind="reward_model")
         model = cls(values["observation_dim"], values["action_dim"], values["hidden"],
                     values["seed"], device)
         apply_fields(model, values, FILE_FIELDS, skip=CONSTRUCTOR_FIELDS)

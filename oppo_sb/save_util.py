@@ -358,6 +358,17 @@ def read_fields(data: dict[str, Any], declared: tuple[Field, ...], source: Path 
     return values
 
 
+def read_declared(path: str | os.PathLike[str], declared: tuple[Field, ...],
+                  kind: str = "oppo") -> tuple[dict[str, Any], dict[str, torch.Tensor],
+                                               dict[str, torch.Tensor], Path]:
+    """A model file read and checked against a class's declaration: (its fields' values,
+    finite weights, optimizer tensors, the file's path)."""
+    data, weights, optimizer = read_model(path, kind)
+    source = model_path(path)
+    check_finite(weights, source)
+    return read_fields(data, declared, source), weights, optimizer, source
+
+
 def apply_fields(obj: Any, values: dict[str, Any], declared: tuple[Field, ...],
                  skip: tuple[str, ...] = ()) -> None:
     """Set what :func:`read_fields` returned on ``obj`` (``skip``: given to its constructor).
