@@ -77,16 +77,6 @@ def _check_counts(*checks: tuple[str, int, int]) -> None:
             raise OPPOError(f"{name} must be >= {least}, got {value}")
 
 
-def _prefs_output(output: Path) -> None:
-    """A preference set's -o (folder or .zip) is checked before any work is done."""
-    from oppo_sb.save_util import check_output
-
-    zipped = output.suffix == ".zip"
-    if not zipped and output.exists() and not (output / "metadata.json").exists():
-        raise OPPOError(f"-o {output} exists and is not a preference set; choose another path")
-    check_output(output, "-o", folder=not zipped)
-
-
 def _read_context(path: Path) -> np.ndarray:
     """A ``--context`` .npy file: a plain array of numbers, never a pickle."""
     if not path.is_file():
@@ -363,12 +353,12 @@ def label(
                                 "segment length; the public OPPO code uses 200)."),
 ) -> None:
     """Label segment pairs with a scripted teacher (true returns) as an oppo-prefs set."""
-    from oppo_sb.preferences import scripted_preferences
+    from oppo_sb.preferences import check_set_output, scripted_preferences
 
     segment_len = OPPOConfig().context_len if segment_len is None else segment_len
     _check_counts(("--queries", queries, 1), ("--segment-len", segment_len, 1),
                   ("--seed", seed, 0), ("--horizon", 1 if horizon is None else horizon, 1))
-    _prefs_output(output)
+    check_set_output(output, "-o")
     data = _dataset(dataset)
     prefs = scripted_preferences(data, queries, segment_len, tie_threshold, mistake_rate,
                                  gamma, seed, horizon=horizon)
@@ -396,12 +386,13 @@ def import_labels(
         is_imitation_file,
         read_label_file,
     )
+    from oppo_sb.preferences import check_set_output
 
     if length is not None:
         _check_counts(("--length", length, 1))
     if not source.exists():
         raise OPPOError(f"{source} does not exist")
-    _prefs_output(output)
+    check_set_output(output, "-o")
     data = _dataset(dataset)
     if is_imitation_file(source):
         prefs = from_imitation(data, source)

@@ -23,7 +23,7 @@ import numpy as np
 from oppo_sb.config import OPPOConfig
 from oppo_sb.data import Batch, TrajectoryDataset
 from oppo_sb.errors import OPPOError
-from oppo_sb.save_util import atomic_folder, atomic_zip, read_json
+from oppo_sb.save_util import atomic_folder, atomic_zip, check_output, read_json
 
 FORMAT_NAME = "oppo-prefs"
 FORMAT_VERSION = 1
@@ -189,10 +189,9 @@ class PreferenceSet:
         target = Path(path)
         files = {"metadata.json": json.dumps(self.metadata, indent=2).encode(),
                  "pairs.csv": self._csv_bytes()}
+        check_set_output(target)
         if target.suffix == ".zip":
             return atomic_zip(target, files)
-        if target.exists() and not (target / "metadata.json").exists():
-            raise OPPOError(f"{target} exists and is not a preference set; choose another path")
         return atomic_folder(target, files)
 
     def _csv_bytes(self) -> bytes:
@@ -227,6 +226,17 @@ class PreferenceSet:
         else:
             raise OPPOError(f"{source} has no pairs.csv, pairs.npz or pairs.parquet")
         return cls(pairs, metadata)
+
+
+def check_set_output(path: str | os.PathLike[str], option: str = "output") -> None:
+    """Refuse a place a preference set cannot go (a ``.zip`` file or a folder), before any
+    work: an existing folder must be a set already, and its parent must be writable."""
+    target = Path(path)
+    zipped = target.suffix == ".zip"
+    if not zipped and target.exists() and not (target / "metadata.json").exists():
+        raise OPPOError(f"{option} {target} exists and is not a preference set; choose another "
+                        "path")
+    check_output(target, option, folder=not zipped)
 
 
 SET_FILES = ("metadata.json", "pairs.csv", "pairs.npz", "pairs.parquet")
