@@ -66,7 +66,9 @@ class OPPOConfig:
     encoder_warmup: bool = True
     """Warm the encoder's learning rate up with the policy's; ``False`` keeps it at
     ``learning_rate`` from the first step, as the public code does (its scheduler wraps the
-    policy's optimizer only)."""
+    policy's optimizer only). Kept on, measured level: hopper-medium-replay, ``cpu`` preset,
+    alpha 0.05, 6,000 steps, seed 0 (2-core Xeon): normalised score 20.7 warmed, 19.7 constant;
+    own-z action error 0.218 both (``benchmarks/RESULTS-xeon.md`` tables e-g)."""
     grad_clip: float = 0.25
     """Gradient-norm clip, applied to the encoder and to the policy each on its own (as the
     public code does), or to both together with ``clip_per_network=False``."""
