@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import contextlib
 import functools
 import inspect
 import itertools
@@ -366,6 +367,81 @@ def label(
     y = prefs["y"]
     console.print(f"Wrote {len(prefs)} scripted pairs to {path} (j preferred {np.mean(y == 1):.0%}"
                   f", i preferred {np.mean(y == 0):.0%}, ties {np.mean(y == 0.5):.0%}).")
+
+
+@app.command()
+@friendly
+def annotate(
+    dataset: str = typer.Argument(None, help="Minari id (minari:<id> or alias)."),
+    output: Path = typer.Option(None, "--output", "-o", help="The set's folder: made when "
+                                "new, continued when it exists."),
+    queries: int = typer.Option(100, help="Number of segment pairs to ask about."),
+    segment_len: int = typer.Option(None, help="Steps per segment (default: OPPOConfig's "
+                                    "context_len K, as label and train use)."),
+    seed: int = typer.Option(0, help="Seed of the pair sampling (label's sampler)."),
+    annotator: str = typer.Option(None, help="Your name on your rows (default: login name)."),
+    host: str = typer.Option("127.0.0.1", help="Address to listen on; anything but the "
+                             "loopback lets other machines answer."),
+    port: int = typer.Option(8765, help="Port to listen on (0: any free one)."),
+    fps: float = typer.Option(10.0, help="Playback speed in frames (steps) per second."),
+    report: Path = typer.Option(None, "--report", help="Print each annotator's agreement with "
+                                "the scripted teacher and with the others for this set, and "
+                                "exit."),
+) -> None:
+    """Label segment pairs yourself in a browser; every answer is saved as it is given."""
+    if report is not None:
+        return _annotation_report(report, dataset)
+    import getpass
+
+    from oppo_sb.annotate.server import AnnotationServer
+    from oppo_sb.annotate.store import AnswerStore
+
+    if dataset is None or output is None:
+        raise OPPOError("annotate needs a dataset and -o: oppo-sb annotate minari:<id> -o "
+                        "prefs/ (or --report prefs/)")
+    segment_len = OPPOConfig().context_len if segment_len is None else segment_len
+    _check_counts(("--queries", queries, 1), ("--segment-len", segment_len, 1),
+                  ("--seed", seed, 0), ("--port", port, 0))
+    if port > 65535 or not 0 < fps <= 240:
+        raise OPPOError("need --port <= 65535 and 0 < --fps <= 240")
+    if queries > 1_000_000:
+        raise OPPOError(f"--queries {queries}: at most 1,000,000 pairs for people to answer")
+    if annotator is None:
+        try:
+            annotator = getpass.getuser()
+        except (KeyError, OSError):
+            annotator = "annotator"
+    data = _dataset(dataset)
+    store = AnswerStore(data, output, queries, segment_len, seed, annotator)
+    server = AnnotationServer(store, host, port, fps)
+    session = server.session
+    if session.media.mode != "video":
+        console.print(f"Segments are shown as state and action curves: {session.media.reason}.")
+    if host not in ("127.0.0.1", "localhost", "::1"):
+        console.print(f"[yellow]warning:[/] listening on {host}: anyone who can reach this "
+                      "machine can open the page and answer.")
+    state = session.state()
+    console.print(f"{annotator}: {state['done']} of {state['total']} pairs done; answers go to "
+                  f"{output}. Open {server.url} (Ctrl-C stops; run the same command to go on).")
+    with contextlib.suppress(KeyboardInterrupt):
+        server.serve_forever()
+    console.print(f"Stopped; {len(store.answered())} answers by {annotator} in {output}.")
+
+
+def _annotation_report(path: Path, dataset: str | None) -> None:
+    from oppo_sb.annotate.store import agreement_report
+    from oppo_sb.preferences import PreferenceSet
+
+    prefs = PreferenceSet.load(path)
+    source = dataset or prefs.metadata.get("dataset_id")
+    data = None
+    if source is not None:
+        try:
+            data = _dataset(source)
+        except OPPOError as exc:
+            console.print(f"(dataset {source} not readable here, so no scripted teacher: {exc})")
+    for line in agreement_report(prefs, data):
+        console.print(line)
 
 
 @friendly

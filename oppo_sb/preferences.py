@@ -403,15 +403,8 @@ def scripted_preferences(dataset: TrajectoryDataset, num_queries: int = 500,
         raise OPPOError(f"num_queries must be in [1, {MAX_QUERIES:,}], got {num_queries}")
     if not 0 <= mistake_rate <= 1 or tie_threshold < 0 or not 0 < gamma <= 1:
         raise OPPOError("need 0 <= mistake_rate <= 1, tie_threshold >= 0, 0 < gamma <= 1")
-    starts_per_episode = dataset.lengths - segment_len + 1
-    eligible = np.nonzero(starts_per_episode > 0)[0]
-    if len(eligible) == 0:
-        raise OPPOError(f"no episode has {segment_len} steps (the longest has "
-                        f"{dataset.lengths.max()}); choose a smaller segment_len")
     rng = np.random.default_rng(seed)
-    weights = starts_per_episode[eligible] / starts_per_episode[eligible].sum()
-    pos = rng.choice(eligible, size=(2, num_queries), p=weights)
-    starts = (rng.random((2, num_queries)) * starts_per_episode[pos]).astype(np.int64)
+    pos, starts = sample_segment_pairs(dataset, num_queries, segment_len, rng)
     returns = _horizon_returns(dataset, pos, starts, int(horizon), gamma)
     y = (returns[1] > returns[0]).astype(np.float64)
     flip = rng.random(num_queries) < mistake_rate
@@ -424,6 +417,23 @@ def scripted_preferences(dataset: TrajectoryDataset, num_queries: int = 500,
                                 dataset.episode_ids[pos[1]], starts[1], segment_len, y,
                                 dataset, source="scripted", teacher=teacher,
                                 query_id=np.arange(num_queries))
+
+
+def sample_segment_pairs(dataset: TrajectoryDataset, num_queries: int, segment_len: int,
+                         rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Random segment pairs: episode positions and starts, each (2, num_queries), row 0 the
+    i segments and row 1 the j segments. An episode is drawn in proportion to its number of
+    full segments, then a start uniformly. The scripted teacher and ``oppo-sb annotate``
+    both sample here."""
+    starts_per_episode = dataset.lengths - segment_len + 1
+    eligible = np.nonzero(starts_per_episode > 0)[0]
+    if len(eligible) == 0:
+        raise OPPOError(f"no episode has {segment_len} steps (the longest has "
+                        f"{dataset.lengths.max()}); choose a smaller segment length")
+    weights = starts_per_episode[eligible] / starts_per_episode[eligible].sum()
+    pos = rng.choice(eligible, size=(2, num_queries), p=weights)
+    starts = (rng.random((2, num_queries)) * starts_per_episode[pos]).astype(np.int64)
+    return pos, starts
 
 
 def _horizon_returns(dataset: TrajectoryDataset, positions: np.ndarray, starts: np.ndarray,

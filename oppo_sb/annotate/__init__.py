@@ -1,0 +1,1 @@
+"""Human labelling in a browser: ``oppo-sb annotate`` (store, render, server)."""
