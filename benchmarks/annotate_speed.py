@@ -1,5 +1,5 @@
 """How fast the labelling page is: renderer frames per second, and seconds from an answer
-(a key press in a real browser) to the next pair on screen.
+(a click in a real browser) to the next pair on screen.
 
     python benchmarks/annotate_speed.py                        # Hopper-v5, 20-step segments
     python benchmarks/annotate_speed.py --dataset minari:hopper-medium-replay --answers 20
@@ -79,7 +79,7 @@ def main() -> None:
             for k in range(args.answers):
                 time.sleep(args.think)
                 begun = time.perf_counter()
-                page.keyboard.press("ArrowLeft")
+                page.click("button[data-choice='left']")
                 page.wait_for_selector(f"body[data-query='{k + 1}']", state="attached",
                                        timeout=120_000)
                 latencies.append(time.perf_counter() - begun)

@@ -396,6 +396,8 @@ def test_in_a_real_browser(hopper, tmp_path):
                         lo = Math.min(lo, d[k]); hi = Math.max(hi, d[k]); }
                     return hi - lo; }""")
                 assert pixels > 50, f"the {side} canvas is blank"
+            left, right = (page.locator(f"#{side}").bounding_box() for side in ("left", "right"))
+            assert left["x"] + left["width"] <= right["x"] and left["y"] == right["y"]  # styled
             assert page.inner_text("#progress") == "1 of 8"
             assert page.inner_text("#annotator") == "alice"
             page.keyboard.press("ArrowLeft")

@@ -1,11 +1,12 @@
 """The labelling page's web server (standard library only).
 
 Routes (nothing else is served; no path from a request touches the file system):
-``GET /`` the page, ``GET /page.js``, ``GET /api/state``, ``GET /media/<query>/<left|right>``
-(a filmstrip PNG, or JSON curves where the dataset cannot be rendered), ``POST /api/answer``
-``{"query_id", "choice"}`` and ``POST /api/undo``. Requests must name this server in
-``Host`` (no DNS rebinding), any ``Origin`` must be this server's own, and POSTs carry the
-page's token; media and answers exist only for queries this server has issued.
+``GET /`` the page, ``GET /page.js`` and ``/page.css``, ``GET /api/state``,
+``GET /media/<query>/<left|right>`` (a filmstrip PNG, or JSON curves where the dataset
+cannot be rendered), ``POST /api/answer`` ``{"query_id", "choice"}`` and
+``POST /api/undo``. Requests must name this server in ``Host`` (no DNS rebinding), any
+``Origin`` must be this server's own, and POSTs carry the page's token; media and answers
+exist only for queries this server has issued.
 """
 
 from __future__ import annotations
@@ -219,6 +220,8 @@ class Handler(BaseHTTPRequestHandler):
                 return self._send(200, page, "text/html; charset=utf-8")
             if path == "/page.js":
                 return self._send(200, _page_file("page.js"), "text/javascript; charset=utf-8")
+            if path == "/page.css":
+                return self._send(200, _page_file("page.css"), "text/css; charset=utf-8")
             if path == "/api/state":
                 return self._json(self.session.state())
             parts = path.split("/")
@@ -268,6 +271,18 @@ class Handler(BaseHTTPRequestHandler):
         self._json(self.session.state())
 
 
+class _Server(ThreadingHTTPServer):
+    daemon_threads = True
+
+    def handle_error(self, request: Any, client_address: Any) -> None:
+        """A browser that closes a tab mid-download is no error; anything else is one line."""
+        import sys
+
+        error = sys.exc_info()[1]
+        if not isinstance(error, ConnectionError):
+            print(f"annotate: request failed: {type(error).__name__}: {error}", file=sys.stderr)
+
+
 class AnnotationServer:
     """The page for one annotator and one set, on ``host:port`` (port 0: any free one)."""
 
@@ -279,7 +294,7 @@ class AnnotationServer:
         handler: type[Handler] = type("BoundHandler", (Handler,), {
             "session": self.session, "allowed_hosts": None})
         try:
-            self.httpd = ThreadingHTTPServer((host, port), handler)
+            self.httpd = _Server((host, port), handler)
         except OSError as exc:
             media.close()
             if exc.errno == 98:  # EADDRINUSE
@@ -287,7 +302,6 @@ class AnnotationServer:
                                 "any)") from None
             raise OPPOError(f"cannot listen on {host}:{port} ({exc.strerror}); pass another "
                             "--host or --port") from None
-        self.httpd.daemon_threads = True
         self.port = self.httpd.server_address[1]
         if not wildcard:
             names = {host, "127.0.0.1", "localhost"} if host in ("127.0.0.1", "localhost") \
