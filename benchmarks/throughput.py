@@ -152,30 +152,8 @@ def acting_latency(model: OPPO, n_envs: int, reps: int) -> float:
     return seconds_per_call(act, reps, model.device, warmup=10)
 
 
-def plain_allocator() -> None:
-    """glibc's default allocator thresholds, as a plain PyTorch process runs (process-wide,
-    so only in a child process)."""
-    import oppo_sb.device
-
-    oppo_sb.device.reuse_freed_memory = lambda: False  # type: ignore[assignment]
-    oppo_module.reuse_freed_memory = oppo_sb.device.reuse_freed_memory  # type: ignore
-
-
-def child_speed(baseline: bool, steps: int, preset: str) -> None:
-    """Training it/s in a fresh process, with or without :func:`reuse_freed_memory`."""
-    if baseline:
-        plain_allocator()
-    dataset = synthetic_dataset(100, 1000)
-    prefs = scripted_preferences(dataset, 1000, 20, seed=0)
-    model = new_model(OPPOConfig(**PRESETS[preset]))
-    seconds = seconds_per_call(lambda: model.train_step(dataset, prefs), steps, model.device)
-    print(json.dumps({"it_per_s": 1 / seconds}))
-
-
 def child_memory(baseline: bool, steps: int, preset: str) -> None:
     """Peak RSS while training on a 1M-step dataset (run in a fresh process)."""
-    if baseline:
-        plain_allocator()
     dataset = synthetic_dataset(1000, 1000)
     prefs = scripted_preferences(dataset, 1000, 20, seed=0)
     model = new_model(OPPOConfig(**PRESETS[preset]))
@@ -188,8 +166,9 @@ def child_memory(baseline: bool, steps: int, preset: str) -> None:
     print(json.dumps({"peak_rss_mib": peak_mib, "steps": dataset.num_steps}))
 
 
-def in_child(mode: str, baseline: bool, steps: int, preset: str) -> dict[str, float]:
-    args = [sys.executable, __file__, mode, "--steps", str(steps), "--preset", preset]
+def memory_in_child(baseline: bool, steps: int, preset: str) -> dict[str, float]:
+    args = [sys.executable, __file__, "--child-memory", "--steps", str(steps),
+            "--preset", preset]
     if baseline:
         args.append("--baseline")
     out = subprocess.run(args, check=True, capture_output=True, text=True).stdout
@@ -211,13 +190,11 @@ def main() -> None:
                         help="with --quality-steps: run bf16 even where it is only emulated "
                         "(same arithmetic, slower)")
     parser.add_argument("--child-memory", action="store_true", help=argparse.SUPPRESS)
-    parser.add_argument("--child-speed", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--baseline", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--steps", type=int, default=5, help=argparse.SUPPRESS)
     args = parser.parse_args()
-    if args.child_memory or args.child_speed:
-        (child_memory if args.child_memory else child_speed)(args.baseline, args.steps,
-                                                            args.preset)
+    if args.child_memory:
+        child_memory(args.baseline, args.steps, args.preset)
         return
 
     device = resolve_device(args.device)
@@ -280,14 +257,8 @@ def main() -> None:
         rows.append((f"predict ms, batch {n_envs} ({auto})", fast * 1e3, base * 1e3, "lower"))
 
     if device.type == "cpu":
-        fast, base = alternating(
-            lambda: in_child("--child-speed", False, 3 * args.train_steps, args.preset)[
-                "it_per_s"],
-            lambda: in_child("--child-speed", True, 3 * args.train_steps, args.preset)[
-                "it_per_s"], max(args.rounds, 1))
-        rows.append(("training it/s, fresh process (allocator)", fast, base, "higher"))
-        fast_mem = in_child("--child-memory", False, args.memory_steps, args.preset)
-        base_mem = in_child("--child-memory", True, args.memory_steps, args.preset)
+        fast_mem = memory_in_child(False, args.memory_steps, args.preset)
+        base_mem = memory_in_child(True, args.memory_steps, args.preset)
         rows.append((f"peak RSS MiB ({fast_mem['steps'] / 1e6:.0f}M-step dataset, fp32)",
                      fast_mem["peak_rss_mib"], base_mem["peak_rss_mib"], "lower"))
 

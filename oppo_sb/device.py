@@ -2,10 +2,7 @@
 
 from __future__ import annotations
 
-import ctypes
 import functools
-import os
-import sys
 from contextlib import AbstractContextManager
 from pathlib import Path
 
@@ -79,22 +76,4 @@ def autocast(device: torch.device, precision: str) -> AbstractContextManager[Non
     return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
 
 
-@functools.cache
-def reuse_freed_memory() -> bool:
-    """Have glibc keep freed blocks below 32 MiB for reuse instead of returning them to the
-    system (``mallopt(M_MMAP_THRESHOLD, 32 MiB)``, once per process; a no-op off glibc or
-    when ``MALLOC_MMAP_THRESHOLD_`` is set). A CPU training step allocates and frees the same
-    activation buffers every step; served from fresh pages each time, their first writes
-    (page faults) cost about a tenth of the step. True when the setting took."""
-    if not sys.platform.startswith("linux") or "MALLOC_MMAP_THRESHOLD_" in os.environ:
-        return False
-    try:
-        mallopt = ctypes.CDLL(None).mallopt
-    except (OSError, AttributeError):
-        return False
-    m_mmap_threshold = -3  # glibc's malloc.h
-    return bool(mallopt(m_mmap_threshold, 32 << 20))
-
-
-__all__ = ["PRECISIONS", "autocast", "native_bf16", "resolve_device", "resolve_precision",
-           "reuse_freed_memory"]
+__all__ = ["PRECISIONS", "autocast", "native_bf16", "resolve_device", "resolve_precision"]

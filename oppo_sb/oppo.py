@@ -32,7 +32,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from oppo_sb import __version__
 from oppo_sb.config import OPPOConfig
 from oppo_sb.data import Batch, TrajectoryDataset
-from oppo_sb.device import autocast, resolve_device, resolve_precision, reuse_freed_memory
+from oppo_sb.device import autocast, resolve_device, resolve_precision
 from oppo_sb.errors import OPPOError
 from oppo_sb.history import ContextBuffer
 from oppo_sb.minari_io import as_trajectory_dataset
@@ -313,7 +313,6 @@ class OPPO:
     def train_step(self, data: TrajectoryDataset, prefs: PreferenceSet) -> dict[str, float]:
         """One iteration of Algorithm 1 on a sampled window batch and preference batch."""
         cfg = self.config
-        reuse_freed_memory()
         _set_training(self.encoder, True)
         _set_training(self.policy, True)
         lr = cfg.learning_rate * min(1.0, (self.num_timesteps + 1) / max(cfg.warmup_steps, 1))

@@ -29,17 +29,16 @@ from tests.conftest import TINY
 L = 6  # segment length of these tests
 
 
-@pytest.fixture(scope="module")
-def hopper() -> TrajectoryDataset:
-    """Six short Hopper-v5 episodes of random actions, recorded with their env spec."""
-    env = gym.make("Hopper-v5")
+def recorded(env_id: str, episodes: int = 6) -> TrajectoryDataset:
+    """Short episodes of random actions, recorded with their env spec."""
+    env = gym.make(env_id)
     rng = np.random.default_rng(0)
     obs, acts, rews = [], [], []
-    for episode in range(6):
+    for episode in range(episodes):
         o, _ = env.reset(seed=episode)
         ep_obs, ep_act, ep_rew = [], [], []
         for _ in range(25):
-            a = rng.uniform(-1, 1, 3).astype(np.float32)
+            a = rng.uniform(-1, 1, env.action_space.shape).astype(np.float32)
             ep_obs.append(o)
             ep_act.append(a)
             o, r, term, trunc, _ = env.step(a)
@@ -50,8 +49,13 @@ def hopper() -> TrajectoryDataset:
         acts.append(np.array(ep_act))
         rews.append(np.array(ep_rew))
     env.close()
-    return TrajectoryDataset(obs, acts, rews, episode_ids=np.arange(6) * 10 + 3,
-                             dataset_id="test/hopper/random-v0", env_spec=gym.spec("Hopper-v5"))
+    return TrajectoryDataset(obs, acts, rews, episode_ids=np.arange(episodes) * 10 + 3,
+                             dataset_id="test/hopper/random-v0", env_spec=gym.spec(env_id))
+
+
+@pytest.fixture(scope="module")
+def hopper() -> TrajectoryDataset:
+    return recorded("Hopper-v5")
 
 
 def store(data: TrajectoryDataset, folder: Path, who: str = "alice", n: int = 8,
@@ -162,20 +166,22 @@ def renderer_or_skip(data: TrajectoryDataset) -> SegmentRenderer:
         pytest.skip(f"no headless OpenGL here: {exc}")
 
 
-def test_frames_restore_the_recorded_pose(hopper):
-    r = renderer_or_skip(hopper)
+@pytest.mark.parametrize("env_id", ["Hopper-v5", "Walker2d-v5", "HalfCheetah-v5"])
+def test_frames_restore_the_recorded_pose(env_id, hopper):
+    data = hopper if env_id == "Hopper-v5" else recorded(env_id, episodes=2)
+    r = renderer_or_skip(data)
     try:
         frames = r.frames(1, 2, L)
         assert frames.shape == (L, 180, 240, 3) and frames.dtype == np.uint8
         assert frames.std() > 10 and np.abs(np.diff(frames.astype(int), axis=0)).mean() > 0.1
         # the pose of the last frame gives back the recorded observation
-        recorded = hopper.observations[hopper.offsets[1] + 2 + L - 1]
+        last = data.observations[data.offsets[1] + 2 + L - 1]
         r.env.data.qpos[:] = r.data.qpos
         r.env.data.qvel[:] = r.data.qvel
-        np.testing.assert_allclose(r.env._get_obs(), recorded, rtol=1e-5, atol=1e-5)
-        # root x integrated from the recorded forward velocity
-        first = hopper.offsets[1] + 2
-        velocity = hopper.observations[first:first + L, 5]
+        np.testing.assert_allclose(r.env._get_obs(), last, rtol=1e-5, atol=1e-5)
+        # root x integrated from the recorded forward velocity (qvel[0], after qpos[1:])
+        first = data.offsets[1] + 2
+        velocity = data.observations[first:first + L, r.model.nq - 1]
         assert r.data.qpos[0] == pytest.approx(velocity.sum() * r.env.dt, rel=1e-5)
     finally:
         r.close()
