@@ -20,8 +20,10 @@ skips what is already there, and an OPPO run stopped midway resumes from its las
 (``--checkpoint-every``, bit-exact). Rows carry their dataset's episode and step counts and mean
 return (``data``), and a run on another build of a dataset (a rebuild from the same recipe
 on another machine gave other data) is refused rather than mixed into its table. OPPO runs
-add rows for the policy conditioned on the best and the worst dataset segment's embedding
-(``oppo@z_high``, ``oppo@z_low``) and, for seed 0, the z-space percentile (``zspace``);
+add rows for the policy conditioned on the embedding of the best and the worst dataset
+segment (``oppo@z_high``, ``oppo@z_low``) and whole trajectory (``oppo@z_high_traj``,
+``oppo@z_low_traj``, the paper's definition) and, for seed 0 without a variant, the z-space
+percentile (``zspace``);
 every OPPO row carries ``context_use``, the policy's action error with each window's own
 embedding, another window's and z*, and every OPPO run adds rows for its policy deployed
 with z* rescaled to the dataset embeddings' norm and with the embedding nearest to z*
@@ -277,7 +279,7 @@ def _score_row(spec: RunSpec, method: str, returns: list[float], wall: float,
 def job_oppo(spec: RunSpec) -> list[dict[str, Any]]:
     from oppo_sb import OPPOConfig
     from oppo_sb.analysis import context_use, plot_z_space, z_space
-    from oppo_sb.envs.evaluation import evaluate_episodes, evaluate_returns
+    from oppo_sb.envs.evaluation import evaluate_episodes
     from oppo_sb.minari_io import as_trajectory_dataset
 
     data = as_trajectory_dataset(f"minari:{spec.dataset}")
@@ -296,14 +298,9 @@ def job_oppo(spec: RunSpec) -> list[dict[str, Any]]:
         extra["success_rate"] = float(successes.mean())
     rows = [_score_row(spec, spec.method, returns.tolist(), wall, data.ref_scores, **extra)]
     rows += deployment_rows(spec, model, data, wall)
-    if spec.method == "oppo" and not spec.variant:
-        best, worst = data.extreme_segments(config.context_len)
-        for label, segment in (("oppo@z_high", best), ("oppo@z_low", worst)):
-            with model.using_context(model.encode(segment)[0]):
-                returns = evaluate_returns(model, env_id, EVAL_EPISODES, EVAL_SEED,
-                                           n_envs=EVAL_EPISODES)
-            rows.append(_score_row(spec, label, returns.tolist(), wall, data.ref_scores))
-        if spec.seed == 0:
+    if spec.method == "oppo":
+        rows += extreme_rows(spec, model, data, wall)
+        if spec.seed == 0 and not spec.variant:
             space = z_space(model, data, segments=1000, seed=0)
             folder = Path(spec.figures)
             folder.mkdir(parents=True, exist_ok=True)
@@ -322,21 +319,42 @@ def job_oppo(spec: RunSpec) -> list[dict[str, Any]]:
     return rows
 
 
-def deployment_rows(spec: RunSpec, model: Any, data: Any, wall: float
-                    ) -> list[dict[str, Any]]:
-    """The final policy deployed with z* rescaled to the dataset embeddings' norm and with
-    the dataset embedding nearest to z* (``<method>@z*-rescaled``, ``<method>@z-nearest``)."""
-    from oppo_sb.analysis import deployment_contexts
+def context_rows(spec: RunSpec, model: Any, data: Any, wall: float,
+                 contexts: dict[str, Any]) -> list[dict[str, Any]]:
+    """The final policy evaluated under each named context (``<method>@<name>`` rows)."""
     from oppo_sb.envs.evaluation import evaluate_returns
 
     rows = []
-    for name, z in deployment_contexts(model, data).items():
+    for name, z in contexts.items():
         with model.using_context(z):
             returns = evaluate_returns(model, data.env_spec.id, EVAL_EPISODES, EVAL_SEED,
                                        n_envs=EVAL_EPISODES)
         rows.append(_score_row(spec, f"{spec.method}@{name}", returns.tolist(), wall,
                                data.ref_scores))
     return rows
+
+
+def deployment_rows(spec: RunSpec, model: Any, data: Any, wall: float
+                    ) -> list[dict[str, Any]]:
+    """The final policy deployed with z* rescaled to the dataset embeddings' norm and with
+    the dataset embedding nearest to z* (``<method>@z*-rescaled``, ``<method>@z-nearest``)."""
+    from oppo_sb.analysis import deployment_contexts
+
+    return context_rows(spec, model, data, wall, deployment_contexts(model, data))
+
+
+EXTREMES = ("z_high", "z_low", "z_high_traj", "z_low_traj")
+"""Contexts of table (b): the embeddings of the best and worst segment of K steps, and of the
+best and worst whole trajectory (the paper's definition)."""
+
+
+def extreme_rows(spec: RunSpec, model: Any, data: Any, wall: float) -> list[dict[str, Any]]:
+    """The final policy under each of :data:`EXTREMES` (``oppo@z_high`` ...)."""
+    best, worst = data.extreme_segments(model.config.context_len)
+    trajectories = model.encode_episodes(data, data.extreme_episodes())
+    contexts = dict(zip(EXTREMES, [model.encode(best)[0], model.encode(worst)[0],
+                                   *trajectories], strict=True))
+    return context_rows(spec, model, data, wall, contexts)
 
 
 def train_resumably(spec: RunSpec, data: Any, prefs: Any, config: Any,
@@ -496,8 +514,9 @@ def command_run(args: argparse.Namespace) -> None:
 
 
 def command_deploy(args: argparse.Namespace) -> None:
-    """Add the deployment-variant rows (:func:`deployment_rows`) of finished OPPO runs that
-    lack them, from each run's saved final model (runs from before the harness made them)."""
+    """Add the deployment-variant rows (:func:`deployment_rows`) and the extreme-context
+    rows (:func:`extreme_rows`) of finished OPPO runs that lack them, from each run's saved
+    final model (runs from before the harness made them)."""
     import torch
 
     from oppo_sb import OPPO
@@ -505,10 +524,16 @@ def command_deploy(args: argparse.Namespace) -> None:
 
     torch.set_num_threads(args.threads)
     rows = load_results(args.results)
-    have = {RunSpec.of({**r, "method": r["method"].split("@")[0]}).key for r in rows
-            if r["method"].endswith("@z-nearest")}
-    todo = [RunSpec.of(r) for r in rows if r["method"] in ("oppo", "oppo-a")
-            and RunSpec.of(r).key not in have and RunSpec.of(r).final_model_file.exists()]
+
+    def having(suffix: str) -> set[tuple[Any, ...]]:
+        return {RunSpec.of({**r, "method": r["method"].split("@")[0]}).key for r in rows
+                if r["method"].endswith(suffix)}
+
+    deployed, extremes = having("@z-nearest"), having("@z_low_traj")
+    runs = [RunSpec.of(r) for r in rows if r["method"] in ("oppo", "oppo-a")
+            and RunSpec.of(r).final_model_file.exists()]
+    todo = [run for run in runs if run.key not in deployed
+            or (run.method == "oppo" and run.key not in extremes)]
     data: dict[str, Any] = {}
     walls = {RunSpec.of(r).key: r["wall_s"] for r in rows}
     for run in todo:
@@ -517,7 +542,13 @@ def command_deploy(args: argparse.Namespace) -> None:
         model = OPPO.load(run.final_model_file, device="cpu")
         made = dataclasses.replace(run, command=invocation(),
                                    date=datetime.date.today().isoformat())
-        added = deployment_rows(made, model, data[run.dataset], walls[run.key])
+        added = [] if run.key in deployed else \
+            deployment_rows(made, model, data[run.dataset], walls[run.key])
+        if run.method == "oppo" and run.key not in extremes:
+            old = {r["method"] for r in rows if RunSpec.of(
+                {**r, "method": r["method"].split("@")[0]}).key == run.key}
+            added += [r for r in extreme_rows(made, model, data[run.dataset], walls[run.key])
+                      if r["method"] not in old]  # older runs have the segment rows
         append_results(added, args.results)
         print(f"{run.method} {run.dataset} seed {run.seed} {run.variant}: " + ", ".join(
             f"{r['method']} {r['normalized']:.1f}" for r in added), flush=True)

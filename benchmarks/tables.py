@@ -25,7 +25,8 @@ PUBLISHED = {
 }
 NAMES = {"oppo": "OPPO", "oppo-a": "OPPO-a", "iql+r": "IQL+r", "iql+rpsi": "IQL+r_psi",
          "dt+r": "DT+r", "bc": "BC", "oppo@z_high": "OPPO at z_high",
-         "oppo@z_low": "OPPO at z_low"}
+         "oppo@z_low": "OPPO at z_low", "oppo@z_high_traj": "OPPO at z_high (trajectory)",
+         "oppo@z_low_traj": "OPPO at z_low (trajectory)"}
 
 
 def cell(rows: Sequence[dict[str, Any]]) -> str:
@@ -82,12 +83,20 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str,
              for d in datasets if d in PUBLISHED],
           used, f"{DEFAULT_LABELS} scripted labels; IQL+r_psi runs IQL on the dataset "
           "relabelled by a Bradley-Terry reward model fitted to the same labels.")
-    contexts = ("oppo", "oppo@z_high", "oppo@z_low")
-    used = [r for r in base if r["method"] in contexts]
-    block("(b) The policy under z*, z_high (best segment) and z_low (worst segment)",
-          ["dataset", "z*", "z_high", "z_low"],
-          [[d, *(cell(select(used, dataset=d, method=m)) for m in contexts)] for d in datasets],
-          used)
+    contexts = ("", "@z_high", "@z_low", "@z_high_traj", "@z_low_traj")
+    used = [r for r in rows if r["method"] in {"oppo" + c for c in contexts}]
+    keys = sorted({(r["dataset"], r["labels"], r["variant"]) for r in used
+                   if r["method"] != "oppo" and r["method"].startswith("oppo@z_")})
+    block("(b) The policy under z*, z_high and z_low: the best and worst segment, and the best "
+          "and worst trajectory",
+          ["dataset", "labels", "variant", "z*", "z_high (segment)", "z_low (segment)",
+           "z_high (trajectory)", "z_low (trajectory)"],
+          [[d, str(n), v or "-", *(cell(select(used, dataset=d, labels=n, variant=v,
+                                                method="oppo" + c)) for c in contexts)]
+           for d, n, v in keys] or [["-"] * 8],
+          [r for r in used if (r["dataset"], r["labels"], r["variant"]) in keys],
+          "Segments are K steps (the policy's context length); a trajectory is a whole "
+          "episode, read by the encoder in one pass (the paper's z_high / z_low).")
     used = [r for r in base if r["method"] in ("oppo", "oppo-a")]
     # (c) to (e) compare within a budget: where it has no OPPO-a row, one label count or no
     # variant, there is nothing to compare and the table is left out.
@@ -192,6 +201,7 @@ CLAIMS = (
     # (paper claim, higher side, lower side, strict); each compared dataset by dataset.
     ("Table 2: z* >= z_high", "oppo", "oppo@z_high", False),
     ("Table 2: z_high > z_low", "oppo@z_high", "oppo@z_low", True),
+    ("Table 2: z_high > z_low (trajectories)", "oppo@z_high_traj", "oppo@z_low_traj", True),
     ("Table 3: OPPO >= DT+r", "oppo", "dt+r", False),
     ("Table 3: OPPO >= IQL+r_psi", "oppo", "iql+rpsi", False),
     ("Table 4: OPPO > OPPO-a", "oppo", "oppo-a", True),

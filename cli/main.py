@@ -302,7 +302,9 @@ def evaluate(
     episodes: int = typer.Option(10, "--episodes", "-n", help="Evaluation episodes."),
     env: str = typer.Option(None, help="Gymnasium env id (default: the dataset's env)."),
     context: str = typer.Option("z_star", help="z_star, best, worst (the dataset's best / "
-                                "worst segment's embedding) or a .npy file of z."),
+                                "worst segment's embedding), best-trajectory, "
+                                "worst-trajectory (its best / worst whole episode's) or a .npy "
+                                "file of z."),
     dataset: str = typer.Option(None, help="Dataset for --context best/worst (default: the "
                                 "model's training dataset)."),
     seed: int = typer.Option(0, help="Seed of the evaluation envs."),
@@ -316,17 +318,24 @@ def evaluate(
     if env_id is None:
         raise OPPOError("the model does not know its environment; pass --env")
     z = None
-    if context in ("best", "worst"):
+    extremes = ("best", "worst", "best-trajectory", "worst-trajectory")
+    if context in extremes:
         spec = dataset or model.dataset_id
         if spec is None:
             raise OPPOError(f"--context {context} needs --dataset")
-        best, worst = _dataset(spec).extreme_segments(model.config.context_len)
-        z = model.encode(best if context == "best" else worst)[0]
+        data = _dataset(spec)
+        if context.endswith("-trajectory"):
+            best_episode, worst_episode = data.extreme_episodes()
+            z = model.encode_episodes(data, [best_episode if context.startswith("best")
+                                             else worst_episode])[0]
+        else:
+            best, worst = data.extreme_segments(model.config.context_len)
+            z = model.encode(best if context == "best" else worst)[0]
     elif context != "z_star":
         path = Path(context)
         if path.suffix != ".npy":
-            raise OPPOError(f"--context must be z_star, best, worst or a .npy file, not "
-                            f"{context!r}")
+            raise OPPOError(f"--context must be z_star, {', '.join(extremes)} or a .npy file, "
+                            f"not {context!r}")
         z = _read_context(path)
     with model.using_context(z):
         mean, std = _evaluate(model, env_id, episodes, seed)

@@ -191,6 +191,12 @@ class TrajectoryDataset:
             self.gather(np.array([p]), np.array([k]), np.array([length])) for _, p, k in
             (best, worst))
 
+    def extreme_episodes(self) -> tuple[int, int]:
+        """Positions of the highest- and lowest-return episodes (the paper's best and worst
+        trajectories)."""
+        returns = self.episode_returns()
+        return int(returns.argmax()), int(returns.argmin())
+
     def window_index(self, rng: np.random.Generator, batch_size: int, context_len: int
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(positions, starts, lengths) of windows of up to K steps ending at a uniformly drawn

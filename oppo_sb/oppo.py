@@ -288,6 +288,14 @@ class OPPO:
         return self
 
     def _check_data(self, data: TrajectoryDataset, prefs: PreferenceSet) -> None:
+        self._check_dataset(data)
+        prefs.validate(data)
+        longest_segment = int(prefs["length"].max())
+        if longest_segment > self.config.max_segment_len:
+            raise OPPOError(f"preference segments of {longest_segment} steps exceed "
+                            f"max_segment_len={self.config.max_segment_len}; raise it")
+
+    def _check_dataset(self, data: TrajectoryDataset) -> None:
         if data.obs_dim != self.observation_space.shape[0] \
                 or data.act_dim != self.action_space.shape[0]:
             raise OPPOError(f"the dataset has observations of size {data.obs_dim} and actions "
@@ -304,11 +312,6 @@ class OPPO:
         if longest > self.config.max_timestep:
             raise OPPOError(f"the dataset has an episode of {longest} steps but max_timestep is "
                             f"{self.config.max_timestep}; raise config.max_timestep")
-        prefs.validate(data)
-        longest_segment = int(prefs["length"].max())
-        if longest_segment > self.config.max_segment_len:
-            raise OPPOError(f"preference segments of {longest_segment} steps exceed "
-                            f"max_segment_len={self.config.max_segment_len}; raise it")
 
     def train_step(self, data: TrajectoryDataset, prefs: PreferenceSet) -> dict[str, float]:
         """One iteration of Algorithm 1 on a sampled window batch and preference batch."""
@@ -439,6 +442,22 @@ class OPPO:
             raise OPPOError(f"segments of {states.shape[1]} steps exceed max_segment_len="
                             f"{self.config.max_segment_len}")
         return self._encode_batch(self._to_torch(segments)).cpu().numpy()
+
+    def encode_episodes(self, dataset: Any, positions: Any) -> np.ndarray:
+        """Embeddings z (n, Z) of whole episodes of ``dataset`` (positional indices), each
+        read by the encoder in one pass however long it is (``max_segment_len`` bounds
+        training segments, not this): the paper's z of a trajectory."""
+        data = as_trajectory_dataset(dataset)
+        self._check_dataset(data)
+        out = []
+        for position in np.asarray(positions, dtype=np.int64).reshape(-1):
+            if not 0 <= position < data.num_episodes:
+                raise OPPOError(f"episode position {position} is not in the dataset's "
+                                f"{data.num_episodes} episodes")
+            episode = data.gather(np.array([position]), np.array([0]),
+                                  data.lengths[[position]])
+            out.append(self._encode_batch(self._to_torch(episode)).cpu().numpy()[0])
+        return np.stack(out) if out else np.zeros((0, self.config.z_dim), np.float32)
 
     @property
     def context(self) -> np.ndarray:

@@ -35,3 +35,25 @@ def test_each_context_reaches_the_policy(env, dataset, prefs):
         other = context_use(trained, dataset, windows=200)
     assert (other.own, other.shuffled) == (use.own, use.shuffled)  # same windows, same seed
     assert other.deployed != pytest.approx(use.deployed, rel=1e-3)
+
+
+def test_whole_episodes_are_encoded_in_one_pass(trained, dataset):
+    from oppo_sb import TrajectoryDataset
+    from oppo_sb.errors import OPPOError
+
+    best, worst = dataset.extreme_episodes()
+    returns = dataset.episode_returns()
+    assert returns[best] == returns.max() and returns[worst] == returns.min()
+    steps = 3 * trained.config.max_segment_len
+    obs = np.random.default_rng(0).normal(size=(steps, dataset.obs_dim)).astype(np.float32)
+    act = np.zeros((steps, dataset.act_dim), np.float32)
+    data = TrajectoryDataset([obs, obs[:5]], [act, act[:5]], action_space=trained.action_space)
+    short = data.gather(np.array([1]), np.array([0]), np.array([5]))
+    np.testing.assert_allclose(trained.encode_episodes(data, [1])[0], trained.encode(short)[0],
+                               rtol=1e-5, atol=1e-6)
+    # an episode longer than max_segment_len (20 here) is read whole, not cut
+    z_long, z_head = trained.encode_episodes(data, [0]), trained.encode(
+        data.gather(np.array([0]), np.array([0]), np.array([20])))
+    assert z_long.shape == (1, trained.config.z_dim) and not np.allclose(z_long, z_head)
+    with pytest.raises(OPPOError, match="episode position 7"):
+        trained.encode_episodes(data, [7])

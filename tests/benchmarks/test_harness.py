@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import json
 import sys
 from pathlib import Path
 
@@ -146,6 +147,7 @@ def test_tables_have_every_claim_and_the_command(tmp_path):
     for title in ("(a)", "(b)", "(c)", "(d)", "(e)"):
         assert title in text
     assert "| hopper-medium | 50.0 (n=1) | 40.0 (n=1) | - | - | - |" in text
+    assert "| hopper-medium | 1000 | - | 50.0 (n=1) | 45.0 (n=1) | 5.0 (n=1) | - | - |" in text
     assert "| hopper-medium | 20.0 (n=1) | 50.0 (n=1) |" in text  # 500 vs 1000 labels
     assert "python benchmarks/harness.py run" in text and "test cpu" in text
 
@@ -217,13 +219,21 @@ def test_deploy_adds_the_deployment_rows_of_saved_runs(tmp_path, monkeypatch, tr
     harness.append_results([old, other, missing], results)
     harness.command_deploy(argparse.Namespace(threads=1, results=results))
     rows = harness.load_results(results)
-    assert [r["method"] for r in rows] == ["oppo", "bc", "oppo", "oppo@z*-rescaled",
-                                           "oppo@z-nearest"]
+    assert [r["method"] for r in rows] == [
+        "oppo", "bc", "oppo", "oppo@z*-rescaled", "oppo@z-nearest", "oppo@z_high",
+        "oppo@z_low", "oppo@z_high_traj", "oppo@z_low_traj"]
     assert all(r["seed"] == 0 and len(r["returns"]) == 10 for r in rows[3:])
     assert all(r["command"].startswith("python benchmarks/harness.py") for r in rows[3:])
     assert rows[3]["date"] != "today" and rows[3]["machine"] == "test cpu"
     harness.command_deploy(argparse.Namespace(threads=1, results=results))  # nothing to do
-    assert len(harness.load_results(results)) == 5
+    assert len(harness.load_results(results)) == 9
+    # a run that has the segment rows already gets only the trajectory rows
+    segment_only = [r for r in rows if not r["method"].endswith("_traj")]
+    results.write_text("".join(json.dumps(r) + "\n" for r in segment_only))
+    harness.command_deploy(argparse.Namespace(threads=1, results=results))
+    assert [r["method"] for r in harness.load_results(results)][7:] == [
+        "oppo@z_high_traj", "oppo@z_low_traj"]
+    rows = harness.load_results(results)
     out = tmp_path / "RESULTS.md"
     tables.write_tables(rows, out)
     assert "(g) Where to deploy" in out.read_text()

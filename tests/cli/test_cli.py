@@ -60,7 +60,7 @@ def test_end_to_end_build_label_train_evaluate(store):
     model = OPPO.load(store / "m.zip")
     assert model.num_timesteps == 20 and model.env_id == "oppo_sb/PointGoal-v0"
     np.save(store / "z.npy", np.zeros(4, np.float32))
-    for context in ("z_star", "worst", store / "z.npy"):
+    for context in ("z_star", "worst", "best-trajectory", store / "z.npy"):
         evaluated = invoke("evaluate", store / "m.zip", "--episodes", "2", "--context", context)
         assert evaluated.exit_code == 0, evaluated.output
         assert "normalised" in evaluated.output
