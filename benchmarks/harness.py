@@ -50,6 +50,8 @@ from pathlib import Path
 from typing import Any
 
 HERE = Path(__file__).resolve().parent
+if str(HERE) not in sys.path:  # its siblings (tables, ray_grid) import by name, as scripts do
+    sys.path.insert(0, str(HERE))
 ROOT = HERE.parent
 MAIN_RESULTS = HERE / "results.jsonl"
 RUNS = HERE / "runs"
@@ -486,31 +488,105 @@ def command_run(args: argparse.Namespace) -> None:
         sys.stdout.write(line + "\n")
         sys.stdout.flush()
 
-    def one(spec: RunSpec) -> None:
-        label = f"{spec.method} {spec.dataset} seed {spec.seed} labels " \
-                f"{spec.labels} {spec.variant}".strip()
-        say(f"start {label}")
-        started = time.perf_counter()
-        child = subprocess.run([sys.executable, __file__, "job",
-                                json.dumps(dataclasses.asdict(spec))],
-                               capture_output=True, text=True,
-                               env={**os.environ, "OMP_NUM_THREADS": str(spec.threads)})
-        lines = [ln for ln in child.stdout.splitlines() if ln.startswith("[")]
-        if child.returncode != 0 or not lines:
-            tail = child.stderr.strip().splitlines()[-3:]
-            say(f"FAILED {label}: {' | '.join(tail)}")
-            return
-        rows = json.loads(lines[-1])
-        append_results(rows, args.results)
+    started: dict[str, float] = {}
+
+    def begin(spec: RunSpec) -> None:
+        started[spec_label(spec)] = time.perf_counter()
+        say(f"start {spec_label(spec)}")
+
+    def finish(spec: RunSpec, rows: list[dict[str, Any]]) -> None:
+        append_results(rows, args.results)  # by the driver only, once per finished run
         scores = ", ".join(
             f"{r['method']} " + (f"{r['normalized']:.1f}" if r.get("normalized") is not None
                                  else f"return {r['score']:.1f}")
             + (f" success {r['success_rate']:.0%}" if "success_rate" in r else "")
             for r in rows if r["method"] != "zspace")
-        say(f"done {label} in {time.perf_counter() - started:.0f}s: {scores}")
+        label = spec_label(spec)
+        say(f"done {label} in {time.perf_counter() - started.get(label, time.perf_counter()):.0f}"
+            f"s: {scores}")
 
-    with ThreadPoolExecutor(args.jobs) as pool:
-        list(pool.map(one, specs))
+    failed: list[str] = []
+
+    def fail(spec: RunSpec, reason: str) -> None:
+        failed.append(f"{spec_label(spec)}: {reason}")
+        say(f"FAILED {spec_label(spec)}: {reason}")
+
+    scheduler = args.scheduler
+    if scheduler == "auto":
+        scheduler = "ray" if ray_installed() else "local"
+        if scheduler == "local" and specs:
+            say("hint: pip install 'oppo-sb[ray]' to run the grid on Ray (all local cores, or a "
+                "cluster with --address)")
+    if scheduler == "ray":
+        from ray_grid import run_on_ray  # benchmarks/ray_grid.py
+
+        run_on_ray(specs, args.address, args.gpus_per_run, job_command, launch, RunError, begin,
+                   finish, fail, say)
+    else:
+        def one(spec: RunSpec) -> None:
+            begin(spec)
+            try:
+                finish(spec, launch(spec))
+            except RunError as exc:
+                fail(spec, str(exc))
+
+        with ThreadPoolExecutor(args.jobs) as pool:
+            list(pool.map(one, specs))
+    if failed:
+        say(f"{len(failed)} of {len(specs)} runs failed:")
+        for line in failed:
+            say(f"  {line}")
+
+
+def spec_label(spec: RunSpec) -> str:
+    return f"{spec.method} {spec.dataset} seed {spec.seed} labels {spec.labels} " \
+        f"{spec.variant}".strip()
+
+
+class RunError(RuntimeError):
+    """A run's job exited with an error (the message is its last lines of stderr)."""
+
+
+def job_command(spec: RunSpec) -> tuple[list[str], dict[str, str]]:
+    """The child process that runs one spec: ``harness.py job <spec>``, and its environment."""
+    return ([sys.executable, str(Path(__file__).resolve()), "job",
+             json.dumps(dataclasses.asdict(spec))],
+            {**os.environ, "OMP_NUM_THREADS": str(spec.threads)})
+
+
+def launch(spec: RunSpec, argv: list[str] | None = None,
+           env: dict[str, str] | None = None) -> list[dict[str, Any]]:
+    """Run one spec in a child process (which dies with its parent, so a killed worker leaves
+    no orphan writing the run's checkpoint); its result rows, or :class:`RunError`."""
+    if argv is None or env is None:
+        argv, env = job_command(spec)
+    if not Path(argv[1]).exists():
+        raise RunError(f"{platform.node()} has no {argv[1]}: every node needs the project at "
+                        "the same path")
+    child = subprocess.run(argv, capture_output=True, text=True, env=env)
+    lines = [ln for ln in child.stdout.splitlines() if ln.startswith("[")]
+    if child.returncode != 0 or not lines:
+        tail = child.stderr.strip().splitlines()[-3:] or [f"exit code {child.returncode}"]
+        raise RunError(" | ".join(tail))
+    return json.loads(lines[-1])  # type: ignore[no-any-return]
+
+
+def _die_with_parent() -> None:
+    """Linux: this process is killed when the one that started it dies."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        parent = os.getppid()
+        ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+        if os.getppid() != parent:  # it died before the call
+            os._exit(1)
+
+
+def ray_installed() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("ray") is not None
 
 
 def command_deploy(args: argparse.Namespace) -> None:
@@ -556,6 +632,7 @@ def command_deploy(args: argparse.Namespace) -> None:
 
 
 def command_job(args: argparse.Namespace) -> None:
+    _die_with_parent()
     print(json.dumps(run_job(RunSpec(**json.loads(args.spec)))))
 
 
@@ -574,7 +651,14 @@ def main() -> None:
                      "(default: the segment; the public OPPO code: 200)")
     run.add_argument("--variant", action="append", help="OPPO config overrides k=v[,k=v]")
     run.add_argument("--preset", choices=tuple(PRESETS), default="cpu")
-    run.add_argument("--jobs", type=int, default=1, help="runs at a time")
+    run.add_argument("--jobs", type=int, default=1, help="runs at a time (local scheduler)")
+    run.add_argument("--scheduler", choices=("auto", "ray", "local"), default="auto",
+                     help="ray: Ray tasks (local cores, or --address); local: this process's "
+                     "pool of --jobs; auto: ray where it is installed")
+    run.add_argument("--address", default=os.environ.get("RAY_ADDRESS"),
+                     help="a running Ray cluster to join (default: $RAY_ADDRESS, else start "
+                     "Ray here with this machine's cores)")
+    run.add_argument("--gpus-per-run", type=float, default=0.0, help="GPUs a run asks Ray for")
     run.add_argument("--threads", type=int, default=1, help="torch threads per run")
     run.add_argument("--checkpoint-every", type=int, default=1000,
                      help="OPPO runs save a checkpoint this often; a rerun resumes from it")
