@@ -22,7 +22,7 @@ import pytest
 os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")  # Ray on 127.0.0.1 only
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 
-from tests.benchmarks.test_harness import harness  # noqa: E402
+from tests.benchmarks.test_harness import harness
 
 JOB = textwrap.dedent('''
     import ctypes, json, os, signal, sys, time
