@@ -453,6 +453,57 @@ def _annotation_report(path: Path, dataset: str | None) -> None:
         console.print(line)
 
 
+@app.command()
+@friendly
+@_with_config_options
+def tune(
+    dataset: str = typer.Option(..., "--dataset", "-d", help="Minari id (minari:<id> or alias)."),
+    preferences: Path = typer.Option(..., "--preferences", "-p", help="An oppo-prefs set."),
+    trials: int = typer.Option(12, help="Configurations to try (the default is one of them)."),
+    steps: int = typer.Option(20_000, help="Gradient steps of a trial that is not stopped."),
+    rungs: int = typer.Option(4, help="Evaluations per trial; ASHA stops the worst after each."),
+    episodes: int = typer.Option(5, help="Evaluation episodes per rung."),
+    seed: int = typer.Option(0, help="Seed of the models and of the search."),
+    output: Path = typer.Option(Path("tune"), "--output", "-o", help="Folder for best.yaml, "
+                                "trials.csv and Ray Tune's own files."),
+    address: str = typer.Option(None, help="A running Ray cluster (default: $RAY_ADDRESS, "
+                                "else Ray here with this machine's cores)."),
+    cpus_per_trial: float = typer.Option(1.0, help="CPUs each trial asks Ray for."),
+    config: Path = typer.Option(None, help="YAML of OPPOConfig fields the search starts from."),
+    **overrides: Any,
+) -> None:
+    """Search alpha, beta, z_star_lr and learning_rate with Ray Tune and ASHA; writes the best
+    configuration as a YAML that 'oppo-sb train --config' reads."""
+    import os
+
+    import yaml
+
+    from oppo_sb.save_util import atomic_bytes
+    from oppo_sb.tuning import SPACE, search, trials_csv
+
+    _check_counts(("--trials", trials, 1), ("--steps", steps, 1), ("--rungs", rungs, 1),
+                  ("--episodes", episodes, 1), ("--seed", seed, 0))
+    check_output(output, "-o", folder=True)
+    base = _load_config(config, overrides)
+    address = address or os.environ.get("RAY_ADDRESS")
+    result = search(dataset, preferences, trials, steps, output, base, rungs, episodes, seed,
+                    address, cpus_per_trial)
+    output.mkdir(parents=True, exist_ok=True)
+    atomic_bytes(output / "best.yaml", yaml.safe_dump(result.best, sort_keys=False).encode())
+    atomic_bytes(output / "trials.csv", trials_csv(result.trials))
+    table = Table("trial", *SPACE, "score", "steps", "status")
+    for row in sorted(result.trials, key=lambda r: -(r["score"] or float("-inf"))):
+        table.add_row(str(row["trial"]), *(f"{row[k]:.3g}" for k in SPACE),
+                      "-" if row["score"] is None else f"{row['score']:.1f}",
+                      str(row["steps"] or "-"), row["status"] + (
+                          f": {row['error'][:60]}" if row["error"] else ""))
+    console.print(table)
+    console.print(f"best score {result.best_score:.1f}: "
+                  + ", ".join(f"{k} {result.best[k]:.3g}" for k in SPACE)
+                  + f"; wrote {output / 'best.yaml'} (oppo-sb train --config "
+                  f"{output / 'best.yaml'}) and {output / 'trials.csv'}")
+
+
 @friendly
 def import_labels(
     source: Path = typer.Argument(..., help="A Preference Transformer label folder, a "

@@ -155,3 +155,52 @@ def test_without_ray_the_grid_runs_here_with_a_hint(tmp_path, monkeypatch, capsy
     harness.command_run(args)
     assert sorted(r["seed"] for r in rows_of(results)) == [0, 1]
     assert "hint: pip install 'oppo-sb[ray]'" in capsys.readouterr().out
+
+
+def test_tune_finds_a_config_at_least_as_good_as_the_default(tmp_path, monkeypatch):
+    pytest.importorskip("ray.tune", reason="Ray Tune is not installed")
+    import numpy as np
+    import torch
+    from typer.testing import CliRunner
+
+    from oppo_sb import OPPO, OPPOConfig, PreferenceSet
+    from oppo_sb.cli.main import app
+    from oppo_sb.config import read_yaml_fields
+    from oppo_sb.envs.evaluation import evaluate_returns
+    from oppo_sb.envs.toy import behaviour_episodes
+    from oppo_sb.minari_io import as_trajectory_dataset, write_minari
+    from tests.cli.test_failures import TINY
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    ep = behaviour_episodes(12, seed=1)
+    write_minari("oppo-sb/pointgoal/medium-v0", ep["observations"], ep["actions"],
+                 ep["rewards"], env="oppo_sb/PointGoal-v0", ref_min_score=-38.0,
+                 ref_max_score=-9.0)
+    dataset = "minari:oppo-sb/pointgoal/medium-v0"
+    runner = CliRunner()
+    assert runner.invoke(app, ["label", dataset, "--queries", "40", "--segment-len", "5",
+                               "-o", str(tmp_path / "prefs")]).exit_code == 0
+    out = runner.invoke(app, ["tune", "-d", dataset, "-p", str(tmp_path / "prefs"), "--trials",
+                              "3", "--steps", "40", "--rungs", "2", "--episodes", "3", "-o",
+                              str(tmp_path / "tune"), *TINY])
+    assert out.exit_code == 0, out.output
+    trials = (tmp_path / "tune" / "trials.csv").read_text().splitlines()
+    assert len(trials) == 4 and trials[0].startswith("trial,alpha,beta,z_star_lr,learning_rate")
+    assert "best score" in out.output
+    best = OPPOConfig.from_dict(read_yaml_fields(tmp_path / "tune" / "best.yaml"))
+    default = OPPOConfig.from_dict(read_yaml_fields(tmp_path / "tune" / "best.yaml")
+                                   | {k: getattr(OPPOConfig(), k) for k in
+                                      ("alpha", "beta", "z_star_lr", "learning_rate")})
+    data, prefs = as_trajectory_dataset(dataset), PreferenceSet.load(tmp_path / "prefs")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        scores = []
+        for config in (best, default):
+            model = OPPO(data.observation_space, data.action_space, config, seed=0,
+                         device="cpu").learn(data, prefs, 40, log_interval=0)
+            scores.append(float(np.mean(evaluate_returns(model, "oppo_sb/PointGoal-v0", 3,
+                                                         1000))))
+    finally:
+        torch.set_num_threads(threads)
+    assert scores[0] >= scores[1] - 1e-6, scores
