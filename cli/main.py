@@ -485,9 +485,8 @@ def tune(
                   ("--episodes", episodes, 1), ("--seed", seed, 0))
     check_output(output, "-o", folder=True)
     base = _load_config(config, overrides)
-    address = address or os.environ.get("RAY_ADDRESS")
     result = search(dataset, preferences, trials, steps, output, base, rungs, episodes, seed,
-                    address, cpus_per_trial)
+                    address or os.environ.get("RAY_ADDRESS"), cpus_per_trial)
     output.mkdir(parents=True, exist_ok=True)
     atomic_bytes(output / "best.yaml", yaml.safe_dump(result.best, sort_keys=False).encode())
     atomic_bytes(output / "trials.csv", trials_csv(result.trials))

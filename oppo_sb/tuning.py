@@ -121,8 +121,9 @@ def search(dataset: str, preferences: str | os.PathLike[str], trials: int, steps
         grid = tuner.fit()
     finally:
         ray.shutdown()
-    rows = []
-    for k, result in enumerate(grid):
+    rows: list[dict[str, Any]] = []
+    for k in range(len(grid)):
+        result = grid[k]
         metrics = result.metrics or {}
         rows.append({"trial": k, **{name: (result.config or {}).get(name) for name in SPACE},
                      "score": metrics.get("score"), "steps": metrics.get("step"),
@@ -133,7 +134,7 @@ def search(dataset: str, preferences: str | os.PathLike[str], trials: int, steps
     scored = [r for r in rows if r["score"] is not None and r["status"] == "finished"]
     if not scored:
         raise OPPOError("no trial finished; see the trials table for each one's error")
-    best = max(scored, key=lambda r: r["score"])
+    best = max(scored, key=lambda r: float(r["score"]))
     return TuneResult({**base.to_dict(), **{k: best[k] for k in SPACE}}, float(best["score"]),
                       rows)
 
