@@ -478,8 +478,8 @@ def tune(
 
     import yaml
 
+    from oppo_sb.cli.tuning import SPACE, search, trials_csv
     from oppo_sb.save_util import atomic_bytes
-    from oppo_sb.tuning import SPACE, search, trials_csv
 
     _check_counts(("--trials", trials, 1), ("--steps", steps, 1), ("--rungs", rungs, 1),
                   ("--episodes", episodes, 1), ("--seed", seed, 0))
@@ -488,7 +488,6 @@ def tune(
     result = search(dataset, preferences, trials, steps, output, base, rungs, episodes, seed,
                     address or os.environ.get("RAY_ADDRESS"), cpus_per_trial)
     output.mkdir(parents=True, exist_ok=True)
-    atomic_bytes(output / "best.yaml", yaml.safe_dump(result.best, sort_keys=False).encode())
     atomic_bytes(output / "trials.csv", trials_csv(result.trials))
     table = Table("trial", *SPACE, "score", "steps", "status")
     for row in sorted(result.trials, key=lambda r: -(r["score"] or float("-inf"))):
@@ -497,6 +496,9 @@ def tune(
                       str(row["steps"] or "-"), row["status"] + (
                           f": {row['error'][:60]}" if row["error"] else ""))
     console.print(table)
+    if result.best is None or result.best_score is None:
+        raise OPPOError(f"no trial finished; each one's error is in {output / 'trials.csv'}")
+    atomic_bytes(output / "best.yaml", yaml.safe_dump(result.best, sort_keys=False).encode())
     console.print(f"best score {result.best_score:.1f}: "
                   + ", ".join(f"{k} {result.best[k]:.3g}" for k in SPACE)
                   + f"; wrote {output / 'best.yaml'} (oppo-sb train --config "

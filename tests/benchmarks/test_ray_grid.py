@@ -215,8 +215,8 @@ def test_a_node_without_the_project_is_named(tmp_path):
 
 def test_tune_refuses_an_unreachable_cluster_in_one_line(tmp_path, monkeypatch):
     pytest.importorskip("ray.tune", reason="Ray Tune is not installed")
+    from oppo_sb.cli.tuning import _connect
     from oppo_sb.errors import OPPOError
-    from oppo_sb.tuning import _connect
 
     started = time.perf_counter()
     with pytest.raises(OPPOError, match="cannot reach the Ray cluster at 127.0.0.1:1"):

@@ -28,9 +28,9 @@ and z*'s learning rate)."""
 
 @dataclass
 class TuneResult:
-    best: dict[str, Any]
-    """The best trial's full OPPOConfig fields."""
-    best_score: float
+    best: dict[str, Any] | None
+    """The best finished trial's full OPPOConfig fields (None: no trial finished)."""
+    best_score: float | None
     trials: list[dict[str, Any]]
     """One mapping per trial: id, searched values, score, steps, status, error."""
 
@@ -133,7 +133,7 @@ def search(dataset: str, preferences: str | os.PathLike[str], trials: int, steps
                      else ""})
     scored = [r for r in rows if r["score"] is not None and r["status"] == "finished"]
     if not scored:
-        raise OPPOError("no trial finished; see the trials table for each one's error")
+        return TuneResult(None, None, rows)
     best = max(scored, key=lambda r: float(r["score"]))
     return TuneResult({**base.to_dict(), **{k: best[k] for k in SPACE}}, float(best["score"]),
                       rows)
@@ -154,8 +154,13 @@ def _connect(address: str | None) -> None:
                             "with 'ray start --head' or pass another --address") from None
     import ray
 
-    ray.init(address=address, log_to_driver=False, include_dashboard=False if not address
-             else None)
+    # Trials read the dataset store the driver reads, wherever they run.
+    env = {k: os.environ[k] for k in ("MINARI_DATASETS_PATH",) if k in os.environ}
+    if address:
+        ray.init(address=address, log_to_driver=False, runtime_env={"env_vars": env})
+    else:  # a Ray of its own here, even where another one runs
+        ray.init(address="local", log_to_driver=False, include_dashboard=False,
+                 runtime_env={"env_vars": env})
 
 
 def trials_csv(rows: list[dict[str, Any]]) -> bytes:
