@@ -350,13 +350,18 @@ EXTREMES = ("z_high", "z_low", "z_high_traj", "z_low_traj")
 best and worst whole trajectory (the paper's definition)."""
 
 
-def extreme_rows(spec: RunSpec, model: Any, data: Any, wall: float) -> list[dict[str, Any]]:
-    """The final policy under each of :data:`EXTREMES` (``oppo@z_high`` ...)."""
-    best, worst = data.extreme_segments(model.config.context_len)
-    trajectories = model.encode_episodes(data, data.extreme_episodes())
-    contexts = dict(zip(EXTREMES, [model.encode(best)[0], model.encode(worst)[0],
-                                   *trajectories], strict=True))
-    return context_rows(spec, model, data, wall, contexts)
+def extreme_rows(spec: RunSpec, model: Any, data: Any, wall: float,
+                 names: tuple[str, ...] = EXTREMES) -> list[dict[str, Any]]:
+    """The final policy under each of ``names`` (of :data:`EXTREMES`; ``oppo@z_high`` ...),
+    embedding only the segments or trajectories those need."""
+    contexts: dict[str, Any] = {}
+    if {"z_high", "z_low"} & set(names):
+        best, worst = data.extreme_segments(model.config.context_len)
+        contexts.update(z_high=model.encode(best)[0], z_low=model.encode(worst)[0])
+    if {"z_high_traj", "z_low_traj"} & set(names):
+        high, low = model.encode_episodes(data, data.extreme_episodes())
+        contexts.update(z_high_traj=high, z_low_traj=low)
+    return context_rows(spec, model, data, wall, {n: contexts[n] for n in names})
 
 
 def train_resumably(spec: RunSpec, data: Any, prefs: Any, config: Any,
@@ -526,7 +531,7 @@ def command_run(args: argparse.Namespace) -> None:
         def one(spec: RunSpec) -> None:
             begin(spec)
             try:
-                finish(spec, launch(spec))
+                finish(spec, launch(*job_command(spec)))
             except RunError as exc:
                 fail(spec, str(exc))
 
@@ -554,12 +559,10 @@ def job_command(spec: RunSpec) -> tuple[list[str], dict[str, str]]:
             {**os.environ, "OMP_NUM_THREADS": str(spec.threads)})
 
 
-def launch(spec: RunSpec, argv: list[str] | None = None,
-           env: dict[str, str] | None = None) -> list[dict[str, Any]]:
-    """Run one spec in a child process (which dies with its parent, so a killed worker leaves
-    no orphan writing the run's checkpoint); its result rows, or :class:`RunError`."""
-    if argv is None or env is None:
-        argv, env = job_command(spec)
+def launch(argv: list[str], env: dict[str, str]) -> list[dict[str, Any]]:
+    """Run one :func:`job_command` child process (which dies with its parent, so a killed
+    worker leaves no orphan writing the run's checkpoint); its result rows, or
+    :class:`RunError`."""
     if not Path(argv[1]).exists():
         raise RunError(f"{platform.node()} has no {argv[1]}: every node needs the project at "
                         "the same path")
@@ -601,30 +604,34 @@ def command_deploy(args: argparse.Namespace) -> None:
     torch.set_num_threads(args.threads)
     rows = load_results(args.results)
 
-    def having(suffix: str) -> set[tuple[Any, ...]]:
-        return {RunSpec.of({**r, "method": r["method"].split("@")[0]}).key for r in rows
-                if r["method"].endswith(suffix)}
+    present: dict[tuple[Any, ...], set[str]] = {}  # run key -> its rows' methods
+    for r in rows:
+        key = RunSpec.of({**r, "method": r["method"].split("@")[0]}).key
+        present.setdefault(key, set()).add(r["method"])
 
-    deployed, extremes = having("@z-nearest"), having("@z_low_traj")
+    def missing(run: RunSpec) -> tuple[bool, tuple[str, ...]]:
+        """Whether the run lacks its deployment rows, and which extreme contexts it lacks
+        (older runs have the segment rows but not the trajectory ones)."""
+        have = present.get(run.key, set())
+        extremes = tuple(n for n in EXTREMES if f"oppo@{n}" not in have) \
+            if run.method == "oppo" else ()
+        return f"{run.method}@z-nearest" not in have, extremes
+
     runs = [RunSpec.of(r) for r in rows if r["method"] in ("oppo", "oppo-a")
             and RunSpec.of(r).final_model_file.exists()]
-    todo = [run for run in runs if run.key not in deployed
-            or (run.method == "oppo" and run.key not in extremes)]
+    todo = [(run, *need) for run in runs if any(need := missing(run))]
     data: dict[str, Any] = {}
     walls = {RunSpec.of(r).key: r["wall_s"] for r in rows}
-    for run in todo:
+    for run, deploy, extremes in todo:
         if run.dataset not in data:
             data[run.dataset] = as_trajectory_dataset(f"minari:{run.dataset}")
         model = OPPO.load(run.final_model_file, device="cpu")
         made = dataclasses.replace(run, command=invocation(),
                                    date=datetime.date.today().isoformat())
-        added = [] if run.key in deployed else \
-            deployment_rows(made, model, data[run.dataset], walls[run.key])
-        if run.method == "oppo" and run.key not in extremes:
-            old = {r["method"] for r in rows if RunSpec.of(
-                {**r, "method": r["method"].split("@")[0]}).key == run.key}
-            added += [r for r in extreme_rows(made, model, data[run.dataset], walls[run.key])
-                      if r["method"] not in old]  # older runs have the segment rows
+        added = deployment_rows(made, model, data[run.dataset], walls[run.key]) if deploy \
+            else []
+        if extremes:
+            added += extreme_rows(made, model, data[run.dataset], walls[run.key], extremes)
         append_results(added, args.results)
         print(f"{run.method} {run.dataset} seed {run.seed} {run.variant}: " + ", ".join(
             f"{r['method']} {r['normalized']:.1f}" for r in added), flush=True)

@@ -22,40 +22,22 @@ retried: it would fail again)."""
 def _run_remote(launch: Callable[..., list[dict[str, Any]]], failure: type[Exception],
                 argv: list[str], env: dict[str, str]) -> list[dict[str, Any]]:
     try:
-        return launch(None, argv, env)
+        return launch(argv, env)
     except failure as exc:
         raise RuntimeError(f"on {socket.gethostname()}: {exc}") from None
 
 
 def connect(address: str | None) -> Any:
-    """``ray.init`` here (all cores) or on the cluster at ``address``; one line if unreachable.
-    Ray here, or a cluster on 127.0.0.1, keeps all its traffic on the loopback address."""
+    """Ray here (all cores) or the cluster at ``address``; a failure is one line."""
     import os
 
-    if address is None or address.split(":")[0] in ("127.0.0.1", "localhost"):
-        os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")  # before ray's import
-    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    import ray
+    from oppo_sb.cli.tuning import connect_ray
+    from oppo_sb.errors import OPPOError
 
-    if address and address != "auto":
-        host, _, port = address.rpartition(":")
-        try:
-            socket.create_connection((host, int(port)), timeout=5).close()
-        except (OSError, ValueError) as exc:  # ray.init itself would wait for minutes
-            raise SystemExit(f"error: cannot reach the Ray cluster at {address} "
-                             f"({type(exc).__name__}: {exc}); start it with 'ray start "
-                             "--head' or pass another --address") from None
     try:
-        if address:
-            ray.init(address=address, log_to_driver=False)
-        else:
-            ray.init(address="local", num_cpus=os.cpu_count(), include_dashboard=False,
-                     log_to_driver=False)
-    except (ConnectionError, TimeoutError, RuntimeError, ValueError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise SystemExit(f"error: cannot reach the Ray cluster at {address} ({first}); start it "
-                         "with 'ray start --head' or pass another --address") from None
-    return ray
+        return connect_ray(address, num_cpus=os.cpu_count())
+    except OPPOError as exc:
+        raise SystemExit(f"error: {exc}") from None
 
 
 def run_on_ray(specs: list[Any], address: str | None, gpus: float,

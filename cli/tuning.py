@@ -79,6 +79,7 @@ def search(dataset: str, preferences: str | os.PathLike[str], trials: int, steps
            cpus_per_trial: float = 1.0) -> TuneResult:
     """Search :data:`SPACE` over ``trials`` configurations of ``steps`` gradient steps each;
     Tune's files go under ``output``. Returns the best configuration and every trial."""
+    ray_environment(address)
     try:
         from ray import tune
         from ray.tune.schedulers import ASHAScheduler
@@ -100,8 +101,9 @@ def search(dataset: str, preferences: str | os.PathLike[str], trials: int, steps
     job = {"dataset": dataset, "preferences": str(Path(preferences).resolve()),
            "base": base.to_dict(), "steps": steps, "rungs": rungs, "episodes": episodes,
            "seed": seed, "eval_seed": 1000, "env": data.env_spec.id}
-    _connect(address)
-    import ray
+    # Trials read the dataset store the driver reads, wherever they run.
+    ray = connect_ray(address, {k: os.environ[k] for k in ("MINARI_DATASETS_PATH",)
+                                if k in os.environ})
 
     space: dict[str, Any] = {k: tune.loguniform(lo, hi) for k, (lo, hi) in SPACE.items()}
     space["_job"] = job
@@ -139,13 +141,24 @@ def search(dataset: str, preferences: str | os.PathLike[str], trials: int, steps
                       rows)
 
 
-def _connect(address: str | None) -> None:
+def ray_environment(address: str | None) -> None:
+    """Settings Ray reads when it is first imported: Ray here, or a cluster on 127.0.0.1,
+    keeps its traffic on the loopback address; no usage statistics."""
+    if address is None or address.split(":")[0] in ("127.0.0.1", "localhost"):
+        os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+
+
+def connect_ray(address: str | None, env_vars: dict[str, str] | None = None,
+                num_cpus: int | None = None) -> Any:
+    """``ray.init`` on a Ray of its own here (even where another one runs), or on the cluster
+    at ``address``, and return the ``ray`` module. An unreachable address is one OPPOError
+    within seconds (``ray.init`` itself waits for minutes); see :func:`ray_environment`.
+    ``env_vars`` reach every worker."""
     import socket
 
-    if address is None or address.split(":")[0] in ("127.0.0.1", "localhost"):
-        os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")  # loopback only
-    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    if address:
+    ray_environment(address)
+    if address and address != "auto":
         host, _, port = address.rpartition(":")
         try:
             socket.create_connection((host, int(port)), timeout=5).close()
@@ -154,13 +167,18 @@ def _connect(address: str | None) -> None:
                             "with 'ray start --head' or pass another --address") from None
     import ray
 
-    # Trials read the dataset store the driver reads, wherever they run.
-    env = {k: os.environ[k] for k in ("MINARI_DATASETS_PATH",) if k in os.environ}
-    if address:
-        ray.init(address=address, log_to_driver=False, runtime_env={"env_vars": env})
-    else:  # a Ray of its own here, even where another one runs
-        ray.init(address="local", log_to_driver=False, include_dashboard=False,
-                 runtime_env={"env_vars": env})
+    runtime_env = {"env_vars": env_vars or {}}
+    try:
+        if address:
+            ray.init(address=address, log_to_driver=False, runtime_env=runtime_env)
+        else:
+            ray.init(address="local", num_cpus=num_cpus, log_to_driver=False,
+                     include_dashboard=False, runtime_env=runtime_env)
+    except (ConnectionError, TimeoutError, RuntimeError, ValueError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise OPPOError(f"cannot start or reach Ray at {address or 'this machine'} ({first}); "
+                        "start it with 'ray start --head' or pass another --address") from None
+    return ray
 
 
 def trials_csv(rows: list[dict[str, Any]]) -> bytes:

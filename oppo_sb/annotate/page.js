@@ -86,6 +86,12 @@ function play() {
   timer = setInterval(draw, 1000 / fps);
 }
 
+// While an answer is in flight nothing is pressable; once all pairs are done only undo is.
+function setButtons(busyNow) {
+  for (const b of document.querySelectorAll("button"))
+    b.disabled = busyNow || (!state.query && b.dataset.choice !== "undo");
+}
+
 function seconds(value) { return value === null ? "-" : value.toFixed(1) + " s"; }
 
 async function show(next) {
@@ -97,7 +103,7 @@ async function show(next) {
   if (!state.query) {
     $("progress").textContent = `${state.done} of ${state.total}`;
     $("pair").hidden = true; $("done").hidden = false;
-    for (const b of document.querySelectorAll("button")) b.disabled = b.dataset.choice !== "undo";
+    setButtons(false);
     shown = null; clearInterval(timer);
     document.body.dataset.query = "";
     return;
@@ -118,7 +124,7 @@ async function act(choice) {
   if (busy || !state) return;
   if (choice !== "undo" && !state.query) return;
   busy = true;
-  for (const b of document.querySelectorAll("button")) b.disabled = true;
+  setButtons(true);
   $("message").textContent = "";
   try {
     const next = choice === "undo" ? await call("POST", "/api/undo", {})
@@ -128,8 +134,7 @@ async function act(choice) {
     $("message").textContent = error.message;
   } finally {
     busy = false;
-    for (const b of document.querySelectorAll("button"))
-      b.disabled = !state.query && b.dataset.choice !== "undo";
+    setButtons(false);
   }
 }
 

@@ -148,25 +148,22 @@ def filmstrip(frames: np.ndarray) -> bytes:
     return png(frames.reshape(-1, *frames.shape[2:]))
 
 
-def curves(dataset: TrajectoryDataset, position: int, start: int, length: int
-           ) -> dict[str, list[list[float]]]:
-    """A segment's states and actions, each dimension scaled by the dataset's own range, for
-    datasets that cannot be rendered: {"states": [dim][t], "actions": [dim][t]}."""
+def value_ranges(dataset: TrajectoryDataset) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The 1st and 99th percentile of each state and action dimension: the curves' scale."""
+    return {name: (np.percentile(values, 1, axis=0), np.percentile(values, 99, axis=0))
+            for name, values in (("states", dataset.observations),
+                                 ("actions", dataset.actions))}
+
+
+def curves(dataset: TrajectoryDataset, ranges: dict[str, tuple[np.ndarray, np.ndarray]],
+           position: int, start: int, length: int) -> dict[str, list[list[float]]]:
+    """A segment's states and actions, each dimension scaled to [0, 1] by ``ranges``
+    (:func:`value_ranges`), for datasets that cannot be rendered:
+    {"states": [dim][t], "actions": [dim][t]}."""
     first = dataset.offsets[position] + start
     out = {}
     for name, values in (("states", dataset.observations), ("actions", dataset.actions)):
-        low, high = _ranges(dataset, name, values)
+        low, high = ranges[name]
         part = (values[first:first + length] - low) / np.maximum(high - low, 1e-8)
         out[name] = np.round(np.clip(part, 0, 1), 4).T.tolist()
     return out
-
-
-_RANGES: dict[tuple[int, str], tuple[np.ndarray, np.ndarray]] = {}
-
-
-def _ranges(dataset: TrajectoryDataset, name: str, values: np.ndarray
-            ) -> tuple[np.ndarray, np.ndarray]:
-    key = (id(dataset), name)
-    if key not in _RANGES:
-        _RANGES[key] = (np.percentile(values, 1, axis=0), np.percentile(values, 99, axis=0))
-    return _RANGES[key]

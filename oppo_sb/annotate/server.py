@@ -11,9 +11,11 @@ exist only for queries this server has issued.
 
 from __future__ import annotations
 
+import functools
 import json
 import queue
 import secrets
+import sys
 import threading
 import time
 from collections import OrderedDict
@@ -23,7 +25,13 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib import resources
 from typing import Any
 
-from oppo_sb.annotate.render import SegmentRenderer, curves, filmstrip, why_not_renderable
+from oppo_sb.annotate.render import (
+    SegmentRenderer,
+    curves,
+    filmstrip,
+    value_ranges,
+    why_not_renderable,
+)
 from oppo_sb.annotate.store import AnswerStore, Query
 from oppo_sb.errors import OPPOError
 
@@ -50,6 +58,11 @@ class MediaWorker:
                                             name="oppo-sb-render")
             self._thread.start()
             started.wait()
+
+    @functools.cached_property
+    def ranges(self) -> dict[str, Any]:
+        """The curves' scale (computed once, on the first curves request)."""
+        return value_ranges(self.store.dataset)
 
     @property
     def mode(self) -> str:
@@ -127,13 +140,14 @@ class Session:
 
     def state(self) -> dict[str, Any]:
         with self.lock:
-            upcoming = self.store.upcoming(1 + PREFETCH)
+            remaining = self.store.remaining()
+            upcoming = remaining[:1 + PREFETCH]
             now = time.monotonic()
             for q in upcoming:
                 self.issued.setdefault(q.query_id, now)
             current = upcoming[0] if upcoming else None
             self.media.want(upcoming)
-            done = len(self.store.queries) - len(self.store.upcoming(len(self.store.queries)))
+            done = len(self.store.queries) - len(remaining)
             return {
                 "annotator": self.store.annotator, "total": len(self.store.queries),
                 "done": done, "mode": self.media.mode, "reason": self.media.reason,
@@ -242,7 +256,7 @@ class Handler(BaseHTTPRequestHandler):
         dataset = self.session.store.dataset
         position, start = (query.position_i, query.start_i) if side == "left" else \
             (query.position_j, query.start_j)
-        self._json(curves(dataset, position, start, query.length))
+        self._json(curves(dataset, media.ranges, position, start, query.length))
 
     def do_POST(self) -> None:
         if not self._trusted() or not secrets.compare_digest(
@@ -276,8 +290,6 @@ class _Server(ThreadingHTTPServer):
 
     def handle_error(self, request: Any, client_address: Any) -> None:
         """A browser that closes a tab mid-download is no error; anything else is one line."""
-        import sys
-
         error = sys.exc_info()[1]
         if not isinstance(error, ConnectionError):
             print(f"annotate: request failed: {type(error).__name__}: {error}", file=sys.stderr)

@@ -38,6 +38,7 @@ CHOICES = {"left": 0.0, "right": 1.0, "equal": 0.5}
 """Answer -> y, P(the right segment j is preferred)."""
 PAIR_COLUMNS = (*COLUMNS, "annotator_id", "query_id")
 SKIPS = "skipped.csv"
+SKIP_COLUMNS = ("annotator_id", "query_id")
 LOCK = ".annotate.lock"
 
 
@@ -118,17 +119,16 @@ class AnswerStore:
                 if r["annotator_id"] == self.annotator}
 
     def skipped(self) -> set[int]:
-        rows = _read_rows(self.folder / SKIPS, ("annotator_id", "query_id"))
+        rows = _read_rows(self.folder / SKIPS, SKIP_COLUMNS)
         return {int(r["query_id"]) for r in rows if r["annotator_id"] == self.annotator}
 
-    def next_query(self) -> Query | None:
-        """The first query this annotator has neither answered nor skipped."""
+    def remaining(self) -> list[Query]:
+        """The queries this annotator has neither answered nor skipped, in order."""
         done = self.answered().keys() | self.skipped()
-        return next((q for q in self.queries if q.query_id not in done), None)
+        return [q for q in self.queries if q.query_id not in done]
 
-    def upcoming(self, count: int) -> list[Query]:
-        done = self.answered().keys() | self.skipped()
-        return [q for q in self.queries if q.query_id not in done][:count]
+    def next_query(self) -> Query | None:
+        return next(iter(self.remaining()), None)
 
     # ----------------------------------------------------------------------------- writing
     def answer(self, query_id: int, choice: str) -> bool:
@@ -141,7 +141,7 @@ class AnswerStore:
             if query_id in self.answered() or query_id in self.skipped():
                 return False
             if choice == "skip":
-                self._rewrite(SKIPS, ("annotator_id", "query_id"),
+                self._rewrite(SKIPS, SKIP_COLUMNS,
                               lambda rows: [*rows, {"annotator_id": self.annotator,
                                                     "query_id": str(query_id)}])
             else:
@@ -161,7 +161,7 @@ class AnswerStore:
             return None
         kind, query_id = self._undo.pop()
         name, columns = ("pairs.csv", PAIR_COLUMNS) if kind == "answer" else \
-            (SKIPS, ("annotator_id", "query_id"))
+            (SKIPS, SKIP_COLUMNS)
 
         def drop(rows: list[dict[str, str]]) -> list[dict[str, str]]:
             return [r for r in rows if not (r["annotator_id"] == self.annotator

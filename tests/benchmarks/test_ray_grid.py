@@ -207,18 +207,17 @@ def test_tune_finds_a_config_at_least_as_good_as_the_default(tmp_path, monkeypat
 
 
 def test_a_node_without_the_project_is_named(tmp_path):
-    spec = harness.RunSpec("bc", "hopper-medium", 0, 1, 1000)
     with pytest.raises(harness.RunError, match="has no /nowhere/harness.py: every node needs "
                        "the project at the same path"):
-        harness.launch(spec, [sys.executable, "/nowhere/harness.py", "job", "{}"], {})
+        harness.launch([sys.executable, "/nowhere/harness.py", "job", "{}"], {})
 
 
 def test_tune_refuses_an_unreachable_cluster_in_one_line(tmp_path, monkeypatch):
     pytest.importorskip("ray.tune", reason="Ray Tune is not installed")
-    from oppo_sb.cli.tuning import _connect
+    from oppo_sb.cli.tuning import connect_ray
     from oppo_sb.errors import OPPOError
 
     started = time.perf_counter()
     with pytest.raises(OPPOError, match="cannot reach the Ray cluster at 127.0.0.1:1"):
-        _connect("127.0.0.1:1")
+        connect_ray("127.0.0.1:1")
     assert time.perf_counter() - started < 30
