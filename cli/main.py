@@ -421,8 +421,16 @@ def annotate(
         except (KeyError, OSError):
             annotator = "annotator"
     data = _dataset(dataset)
+    new_set = not output.exists()
     store = AnswerStore(data, output, queries, segment_len, seed, annotator)
-    server = AnnotationServer(store, host, port, fps)
+    try:
+        server = AnnotationServer(store, host, port, fps)
+    except BaseException:
+        if new_set:  # a failed start leaves no empty set behind
+            import shutil
+
+            shutil.rmtree(output, ignore_errors=True)
+        raise
     session = server.session
     if session.media.mode != "video":
         console.print(f"Segments are shown as state and action curves: {session.media.reason}.")

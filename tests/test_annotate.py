@@ -347,10 +347,16 @@ def test_cli_refusals_are_one_line(hopper_in_store, tmp_path, monkeypatch):
         ([dataset, "-o", str(tmp_path / "a"), "--segment-len", "500"], "longest episode"),
         ([dataset], "annotate needs a dataset and -o"),
     ]
-    for args, expected in cases:
-        out = runner.invoke(app, ["annotate", *args])
-        lines = out.stderr.strip().splitlines()
-        assert out.exit_code == 2 and len(lines) == 1 and expected in lines[0], out.stderr
+    with socket.socket() as taken:  # a port in use, for a set that does not exist yet
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        cases.append(([dataset, "-o", str(tmp_path / "a"), "--segment-len", str(L), "--port",
+                       str(port)], f"port {port} is in use"))
+        for args, expected in cases:
+            out = runner.invoke(app, ["annotate", *args])
+            lines = out.stderr.strip().splitlines()
+            assert out.exit_code == 2 and len(lines) == 1 and expected in lines[0], out.stderr
     assert not (tmp_path / "a").exists()
     out = runner.invoke(app, ["annotate", "--report", str(scripted)])
     assert out.exit_code == 0 and "no annotated pairs in this set (source: scripted)" in out.stdout
