@@ -3,6 +3,7 @@
     python benchmarks/throughput.py                 # about 4 minutes on 2 CPU cores
     python benchmarks/throughput.py --device cuda   # the same on a GPU (benchmarks/gpu_check.sh)
     python benchmarks/throughput.py --preset cpu    # the benchmarks' small model
+    python benchmarks/throughput.py --compiled-acting --rounds 0   # predict, compile=True
     python benchmarks/throughput.py --preset cpu --quality-steps 300 --rounds 0 \
         --emulated-bf16                             # HIM loss after 300 steps, fp32 vs bf16
 
@@ -189,6 +190,9 @@ def main() -> None:
     parser.add_argument("--emulated-bf16", action="store_true",
                         help="with --quality-steps: run bf16 even where it is only emulated "
                         "(same arithmetic, slower)")
+    parser.add_argument("--compiled-acting", action="store_true",
+                        help="also time predict with compile=True against eager oppo-sb "
+                        "(with --rounds 0: only that)")
     parser.add_argument("--child-memory", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--baseline", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--steps", type=int, default=5, help=argparse.SUPPRESS)
@@ -221,8 +225,10 @@ def main() -> None:
     if args.quality_steps:
         print(quality_row(config, dataset, prefs, str(device), args.quality_steps,
                           args.emulated_bf16))
-        if args.rounds == 0:
-            return
+    if args.compiled_acting:
+        compiled_rows(config, str(device), auto, max(args.rounds, 5))
+    if args.rounds == 0 and (args.quality_steps or args.compiled_acting):
+        return
     rows: list[tuple[str, float, float, str]] = []
     flops = 0.0
     models = {}
@@ -290,6 +296,23 @@ def quality_row(config: OPPOConfig, dataset: TrajectoryDataset, prefs: object, d
     (fp32, t32), (bf16, t16) = losses["fp32"], losses["bf16"]
     return (f"HIM loss after {steps} steps: fp32 {fp32:.4f} ({t32:.0f} s), bf16 {bf16:.4f} "
             f"({t16:.0f} s{', emulated' if emulated else ''}): bf16/fp32 {bf16 / fp32:.3f}")
+
+
+def compiled_rows(config: OPPOConfig, device: str, precision: str, rounds: int) -> None:
+    """predict with ``compile=True`` against eager oppo-sb, alternating, same weights."""
+    eager = new_model(config, device, precision)
+    compiled = new_model(config, device, precision)
+    compiled.compile = True
+    print(f"\n{'predict ms (' + precision + ')':<44}{'compiled':>10}{'eager':>10}{'ratio':>8}"
+          f"{'compiling s':>13}")
+    for n_envs, reps in ((1, 300), (16, 100), (64, 40)):
+        started = time.perf_counter()
+        acting_latency(compiled, n_envs, 1)  # both graphs: a padded start, a full window
+        compiling = time.perf_counter() - started
+        fast, base = alternating(lambda n=n_envs, r=reps: acting_latency(compiled, n, r),
+                                 lambda n=n_envs, r=reps: acting_latency(eager, n, r), rounds)
+        print(f"{'batch ' + str(n_envs):<44}{fast * 1e3:>10.2f}{base * 1e3:>10.2f}"
+              f"{base / fast:>7.2f}x{compiling:>13.0f}")
 
 
 def _baseline_act(model: OPPO, n_envs: int, reps: int) -> float:

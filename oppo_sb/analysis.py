@@ -95,11 +95,11 @@ def context_use(model: Any, data: TrajectoryDataset, windows: int = 1000, seed: 
     def error(z: torch.Tensor) -> float:
         total = 0.0
         for k in range(0, len(z), chunk):
-            part = slice(k, k + chunk)
-            predicted = model.policy(batch.states[part], batch.actions[part], z[part],
-                                     batch.timesteps[part], batch.mask[part])
-            steps = float(batch.mask[part].sum())
-            total += steps * float(him_loss(predicted, batch.actions[part], batch.mask[part]))
+            part = batch.rows(slice(k, k + chunk))
+            predicted = model.policy(part.states, part.actions, z[k:k + chunk], part.timesteps,
+                                     part.attention_mask)
+            steps = float(part.mask.sum())
+            total += steps * float(him_loss(predicted, part.actions, part.mask))
         return total / float(batch.mask.sum())
 
     actions = batch.actions[batch.mask]

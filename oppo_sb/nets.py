@@ -1,7 +1,8 @@
 """Networks: one transformer that serves both the encoder I_theta and the policy pi(a | s, z).
 
 Shapes: B batch, T steps, D embedding width, S obs size, A action size, Z context size.
-Masks are boolean with True marking a real (non-padded) step.
+Masks are boolean with True marking a real (non-padded) step; None means no step is padded
+(the caller knows that on the host, so the networks never branch on a tensor's values).
 """
 
 from __future__ import annotations
@@ -117,7 +118,7 @@ class Transformer(nn.Module):
         """x: (B, N, D) tokens; valid: (B, N) bool or None when nothing is padded.
         With ``query`` the last block computes that one position only: (B, 1, D)."""
         attn_mask = None
-        if valid is not None and not bool(valid.all()):
+        if valid is not None:
             n = x.shape[1]
             eye = torch.eye(n, dtype=torch.bool, device=x.device)
             # A padded query may attend to itself only, so no row is fully masked (NaN-free);
@@ -177,11 +178,13 @@ class HindsightEncoder(nn.Module):
         init_weights(self, cfg.init)
 
     def forward(self, states: torch.Tensor, actions: torch.Tensor, timesteps: torch.Tensor,
-                mask: torch.Tensor) -> torch.Tensor:
+                mask: torch.Tensor | None) -> torch.Tensor:
         """states (B,T,S), actions (B,T,A), timesteps (B,T) long, mask (B,T) bool -> (B,Z)."""
         e = self.embed
         time = e.timestep(timesteps)
         x = _interleave(e.state(states) + time, e.action(actions) + time)
+        if mask is None:
+            return self.head(self.body(e.drop(e.ln(x))).mean(1)).float()
         valid = mask.repeat_interleave(2, dim=1)
         h = self.body(e.drop(e.ln(x)), valid)
         weights = valid.unsqueeze(-1).to(h.dtype)
@@ -207,7 +210,7 @@ class ContextPolicy(nn.Module):
         init_weights(self, cfg.init)
 
     def forward(self, states: torch.Tensor, actions: torch.Tensor, z: torch.Tensor,
-                timesteps: torch.Tensor, mask: torch.Tensor,
+                timesteps: torch.Tensor, mask: torch.Tensor | None,
                 last_only: bool = False) -> torch.Tensor:
         """z (B,Z) is placed in every step's context token; returns actions (B,T,A), or
         (B,1,A) for the newest step only with ``last_only`` (what acting needs)."""
@@ -216,7 +219,7 @@ class ContextPolicy(nn.Module):
         time = e.timestep(timesteps)
         ctx = self.context(z).unsqueeze(1).expand(B, T, -1)
         x = _interleave(ctx + time, e.state(states) + time, e.action(actions) + time)
-        valid = mask.repeat_interleave(3, dim=1)
+        valid = None if mask is None else mask.repeat_interleave(3, dim=1)
         if last_only:
             state_tokens = self.body(e.drop(e.ln(x)), valid, query=3 * T - 2)
         else:

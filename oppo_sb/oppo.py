@@ -16,7 +16,7 @@ import math
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -64,6 +64,18 @@ class TensorBatch:
     actions: torch.Tensor
     timesteps: torch.Tensor
     mask: torch.Tensor
+    padded: bool = True
+    """False only when every step is real (known on the host, so checking costs no device
+    sync and leaves no data-dependent branch in a compiled graph)."""
+
+    @property
+    def attention_mask(self) -> torch.Tensor | None:
+        """What the networks take: the mask, or None when nothing is padded."""
+        return self.mask if self.padded else None
+
+    def rows(self, part: slice) -> TensorBatch:
+        return TensorBatch(self.states[part], self.actions[part], self.timesteps[part],
+                           self.mask[part], self.padded)
 
 
 # ------------------------------------------------------------------------------------ losses
@@ -115,14 +127,19 @@ class OPPO:
         or ``"bf16"`` (matrix products under bf16 autocast; weights, optimiser state and losses
         stay fp32). Chosen per machine: a model file records what it was trained with, and
         loads in whatever ``precision`` the new machine resolves
+    :param compile: run ``predict``'s network through ``torch.compile`` (inductor; needs a C++
+        compiler). Acting only: each new batch size, and a history with or without padding,
+        compiles once (about 20 s on a 2-core CPU) before acting faster; training stays eager,
+        which measured faster than compiled on the CPUs tried (README, "Speed and memory")
     :param verbose: 1 prints SB3 log tables to stdout
     :param tensorboard_log: folder for tensorboard logs, or None
     """
 
     def __init__(self, env: Any, action_space: gym.spaces.Space[Any] | None = None,
                  config: OPPOConfig | None = None, *, seed: int | None = None,
-                 device: str = "auto", precision: str = "auto", verbose: int = 0,
-                 tensorboard_log: str | None = None, **overrides: Any) -> None:
+                 device: str = "auto", precision: str = "auto", compile: bool = False,
+                 verbose: int = 0, tensorboard_log: str | None = None,
+                 **overrides: Any) -> None:
         self.env: VecEnv | None = None
         if isinstance(env, gym.spaces.Space):
             if action_space is None:
@@ -158,6 +175,8 @@ class OPPO:
         """The precision this model computes in here: ``"fp32"`` or ``"bf16"``."""
         self.trained_precision: str | None = None
         """The precision of the last ``learn`` (also when it ran on another machine)."""
+        self.compile = bool(compile)
+        self._compiled_policy: Any = None
         self.verbose = verbose
         self.tensorboard_log = tensorboard_log
         self.num_timesteps = 0
@@ -333,7 +352,7 @@ class OPPO:
         with autocast(self.device, self.precision):
             z, z_i, z_j = self._encode_together(window, seg_i, seg_j)
             predicted = self.policy(window.states, window.actions, z, window.timesteps,
-                                    window.mask)
+                                    window.attention_mask)
         loss_him = him_loss(predicted, window.actions, window.mask)
         z_pos, z_neg, weight = order_pairs(z_i, z_j, y)
         loss_pm = preference_loss(self.z_star.detach(), z_pos, z_neg, weight, cfg.margin)
@@ -378,13 +397,18 @@ class OPPO:
         their widths agree."""
         parts = (window, seg_i, seg_j)
         if len({p.states.shape[1] for p in parts}) == 1:
-            joined = TensorBatch(*(torch.cat([getattr(p, f.name) for p in parts])
-                                   for f in fields(TensorBatch)))
-            z_all = self.encoder(joined.states, joined.actions, joined.timesteps, joined.mask)
+            states, actions, timesteps, mask = (
+                torch.cat([getattr(p, name) for p in parts])
+                for name in ("states", "actions", "timesteps", "mask"))
+            joined = TensorBatch(states, actions, timesteps, mask,
+                                 padded=any(p.padded for p in parts))
+            z_all = self.encoder(joined.states, joined.actions, joined.timesteps,
+                                 joined.attention_mask)
             sizes = [p.states.shape[0] for p in parts]
             z, z_i, z_j = torch.split(z_all, sizes)
             return z, z_i, z_j
-        z, z_i, z_j = (self.encoder(p.states, p.actions, p.timesteps, p.mask) for p in parts)
+        z, z_i, z_j = (self.encoder(p.states, p.actions, p.timesteps, p.attention_mask)
+                       for p in parts)
         return z, z_i, z_j
 
     def _pair_segments(self, data: TrajectoryDataset, prefs: PreferenceSet,
@@ -417,15 +441,16 @@ class OPPO:
         return TensorBatch(torch.as_tensor(states, dtype=torch.float32, device=dev),
                      torch.as_tensor(batch.actions, dtype=torch.float32, device=dev),
                      torch.as_tensor(timesteps, dtype=torch.long, device=dev),
-                     torch.as_tensor(batch.mask, dtype=torch.bool, device=dev))
+                     torch.as_tensor(batch.mask, dtype=torch.bool, device=dev),
+                     padded=not bool(batch.mask.all()))
 
     @torch.no_grad()
     def _encode_batch(self, batch: TensorBatch, chunk: int = 256) -> torch.Tensor:
         _set_training(self.encoder, False)
         with autocast(self.device, self.precision):
-            parts = [self.encoder(batch.states[k:k + chunk], batch.actions[k:k + chunk],
-                                  batch.timesteps[k:k + chunk], batch.mask[k:k + chunk])
-                     for k in range(0, batch.states.shape[0], chunk)]
+            parts = [self.encoder(p.states, p.actions, p.timesteps, p.attention_mask)
+                     for p in (batch.rows(slice(k, k + chunk))
+                               for k in range(0, batch.states.shape[0], chunk))]
         return torch.cat(parts)
 
     def encode(self, segments: Batch) -> np.ndarray:
@@ -599,9 +624,25 @@ class OPPO:
             z = self.z_star if self._context is None else self._context
         z = z.expand(batch.states.shape[0], -1)
         with autocast(self.device, self.precision):
-            predicted = self.policy(batch.states, batch.actions, z, batch.timesteps, batch.mask,
-                                    last_only=True)
+            predicted = self._acting_policy(batch.states, batch.actions, z, batch.timesteps,
+                                            batch.attention_mask, last_only=True)
         return predicted[:, -1].cpu().numpy()
+
+    def _acting_policy(self, *args: Any, **kwargs: Any) -> torch.Tensor:
+        """The policy's forward, compiled when ``compile=True`` (weights stay graph inputs, so
+        training between calls is followed)."""
+        if not self.compile:
+            return self.policy(*args, **kwargs)
+        if self._compiled_policy is None:
+            self._compiled_policy = torch.compile(self.policy, dynamic=False)
+        from torch._dynamo.exc import BackendCompilerFailed
+        from torch._inductor.exc import InductorError
+        try:
+            return self._compiled_policy(*args, **kwargs)
+        except (BackendCompilerFailed, InductorError) as exc:  # pages long: one line instead
+            first = (str(exc).strip().splitlines() or [""])[0][:160]
+            raise OPPOError(f"compile=True failed here ({type(exc).__name__}: {first}); "
+                            "install a C++ compiler (g++) or use compile=False") from None
 
     # ---------------------------------------------------------------------------- model files
     def save(self, path: str | Path) -> Path:

@@ -94,3 +94,14 @@ def test_dropout_drops_the_requested_share_and_keeps_the_mean():
     assert abs((y == 0).float().mean().item() - 0.1) < 0.005
     assert abs(y.mean().item() - 1.0) < 0.01
     assert torch.equal(dropout(x, 0.1, training=False), x)
+
+
+def test_no_padding_given_as_none_equals_an_all_true_mask():
+    enc = HindsightEncoder(5, 2, CFG).eval()
+    pol = ContextPolicy(5, 2, CFG, -torch.ones(2), torch.ones(2)).eval()
+    s, a, t, m = _inputs()
+    z = torch.randn(3, 4)
+    assert torch.allclose(enc(s, a, t, m), enc(s, a, t, None), atol=1e-6)
+    assert torch.allclose(pol(s, a, z, t, m), pol(s, a, z, t, None), atol=1e-6)
+    assert torch.allclose(pol(s, a, z, t, m, last_only=True),
+                          pol(s, a, z, t, None, last_only=True), atol=1e-6)
