@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import functools
-from contextlib import AbstractContextManager
+from contextlib import AbstractContextManager, nullcontext
 from pathlib import Path
 
 import torch
@@ -72,8 +72,12 @@ def resolve_precision(name: str, device: torch.device) -> str:
 
 
 def autocast(device: torch.device, precision: str) -> AbstractContextManager[None]:
-    """bf16 autocast for ``precision == "bf16"`` (weights and optimiser state stay fp32)."""
-    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
+    """bf16 autocast for ``precision == "bf16"`` (weights and optimiser state stay fp32); in
+    fp32 nothing at all (a disabled ``torch.autocast`` still costs tens of microseconds per
+    ``predict``)."""
+    if precision != "bf16":
+        return nullcontext()
+    return torch.autocast(device.type, dtype=torch.bfloat16)
 
 
 __all__ = ["PRECISIONS", "autocast", "native_bf16", "resolve_device", "resolve_precision"]
