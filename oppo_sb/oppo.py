@@ -436,13 +436,17 @@ class OPPO:
         """Normalise states and move a numpy batch to the model's device."""
         states = (batch.states - self.state_mean) / self.state_std
         states[~batch.mask] = 0.0
-        dev = self.device
         timesteps = np.minimum(batch.timesteps, self.config.max_timestep - 1)
-        return TensorBatch(torch.as_tensor(states, dtype=torch.float32, device=dev),
-                     torch.as_tensor(batch.actions, dtype=torch.float32, device=dev),
-                     torch.as_tensor(timesteps, dtype=torch.long, device=dev),
-                     torch.as_tensor(batch.mask, dtype=torch.bool, device=dev),
-                     padded=not bool(batch.mask.all()))
+        return TensorBatch(self._tensor(states, np.float32),
+                           self._tensor(batch.actions, np.float32),
+                           self._tensor(timesteps, np.int64), self._tensor(batch.mask, np.bool_),
+                           padded=not bool(batch.mask.all()))
+
+    def _tensor(self, array: np.ndarray, dtype: type) -> torch.Tensor:
+        """``array`` on the device; on a CPU without a copy where it already has the dtype
+        (``torch.as_tensor`` costs about 20 us a call at acting's sizes, this about 5)."""
+        tensor = torch.from_numpy(np.ascontiguousarray(array, dtype=dtype))
+        return tensor if self.device.type == "cpu" else tensor.to(self.device)
 
     @torch.no_grad()
     def _encode_batch(self, batch: TensorBatch, chunk: int = 256) -> torch.Tensor:
