@@ -129,8 +129,8 @@ class OPPO:
         loads in whatever ``precision`` the new machine resolves
     :param compile: run ``predict``'s network through ``torch.compile`` (inductor; needs a C++
         compiler). Acting only: each new batch size, and a history with or without padding,
-        compiles once (about 20 s on a 2-core CPU) before acting faster; training stays eager,
-        which measured faster than compiled on the CPUs tried (README, "Speed and memory")
+        compiles once (16 to 36 s measured on a 2-core CPU) before acting faster; training
+        stays eager, which measured faster than compiled (README, "Speed and memory")
     :param verbose: 1 prints SB3 log tables to stdout
     :param tensorboard_log: folder for tensorboard logs, or None
     """
