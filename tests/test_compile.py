@@ -1,15 +1,19 @@
 """``compile=True``: predict through torch.compile acts as the eager network does."""
 
-import shutil
-
 import numpy as np
 import pytest
 import torch
 
 from oppo_sb import OPPO, OPPOError
 
-pytestmark = pytest.mark.skipif(shutil.which("g++") is None and shutil.which("c++") is None,
-                                reason="torch.compile on a CPU needs a C++ compiler")
+
+@pytest.fixture(scope="module")
+def inductor_works() -> None:
+    """torch.compile on a CPU needs a C++ compiler and Python's headers; skip without them."""
+    try:
+        torch.compile(lambda x: x * 2 + 1)(torch.ones(3))
+    except Exception as exc:
+        pytest.skip(f"torch.compile does not work here: {str(exc).splitlines()[0][:120]}")
 
 
 def _actions(model: OPPO, obs: np.ndarray) -> np.ndarray:
@@ -18,7 +22,8 @@ def _actions(model: OPPO, obs: np.ndarray) -> np.ndarray:
     return np.stack([model.predict(o)[0] for o in obs])
 
 
-def test_compiled_predict_equals_eager_and_follows_training(trained, dataset, prefs, tmp_path):
+def test_compiled_predict_equals_eager_and_follows_training(inductor_works, trained, dataset,
+                                                            prefs, tmp_path):
     path = trained.save(tmp_path / "m.zip")
     compiled = OPPO.load(path, compile=True)
     obs = np.random.default_rng(0).uniform(-1, 1, (trained.config.context_len + 3, 2))
