@@ -445,7 +445,10 @@ class OPPO:
     def _tensor(self, array: np.ndarray, dtype: type) -> torch.Tensor:
         """``array`` on the device; on a CPU without a copy where it already has the dtype
         (``torch.as_tensor`` costs about 20 us a call at acting's sizes, this about 5)."""
-        tensor = torch.from_numpy(np.ascontiguousarray(array, dtype=dtype))
+        array = np.ascontiguousarray(array, dtype=dtype)
+        if not array.flags.writeable:  # torch would warn about sharing it
+            array = array.copy()
+        tensor = torch.from_numpy(array)
         return tensor if self.device.type == "cpu" else tensor.to(self.device)
 
     @torch.no_grad()
