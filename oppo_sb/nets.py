@@ -183,12 +183,13 @@ class HindsightEncoder(nn.Module):
         e = self.embed
         time = e.timestep(timesteps)
         x = _interleave(e.state(states) + time, e.action(actions) + time)
-        if mask is None:
-            return self.head(self.body(e.drop(e.ln(x))).mean(1)).float()
-        valid = mask.repeat_interleave(2, dim=1)
+        valid = None if mask is None else mask.repeat_interleave(2, dim=1)
         h = self.body(e.drop(e.ln(x)), valid)
-        weights = valid.unsqueeze(-1).to(h.dtype)
-        pooled = (h * weights).sum(1) / weights.sum(1).clamp_min(1.0)
+        if valid is None:
+            pooled = h.mean(1)
+        else:
+            weights = valid.unsqueeze(-1).to(h.dtype)
+            pooled = (h * weights).sum(1) / weights.sum(1).clamp_min(1.0)
         return self.head(pooled).float()
 
 

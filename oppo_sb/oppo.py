@@ -642,11 +642,15 @@ class OPPO:
             return self.policy(*args, **kwargs)
         if self._compiled_policy is None:
             self._compiled_policy = torch.compile(self.policy, dynamic=False)
-        from torch._dynamo.exc import BackendCompilerFailed
-        from torch._inductor.exc import InductorError
         try:
             return self._compiled_policy(*args, **kwargs)
-        except (BackendCompilerFailed, InductorError) as exc:  # pages long: one line instead
+        except Exception as exc:
+            from torch._dynamo.exc import BackendCompilerFailed
+            from torch._inductor.exc import InductorError
+
+            if not isinstance(exc, BackendCompilerFailed | InductorError):
+                raise
+            # The compiler's own message is pages long: one line instead.
             first = (str(exc).strip().splitlines() or [""])[0][:160]
             raise OPPOError(f"compile=True failed here ({type(exc).__name__}: {first}); "
                             "install a C++ compiler (g++) or use compile=False") from None
