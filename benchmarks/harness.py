@@ -84,10 +84,10 @@ SEGMENT_LEN = 20
 were labelled with it)."""
 
 
-def data_stamp(dataset: str) -> dict[str, Any]:
-    """What tells one build of a dataset from another: a rebuild from the same recipe on
-    another machine gave other data, sometimes with the same episode and step counts (a
-    halfcheetah episode always lasts 1000 steps), hence the mean return as well."""
+def data_stamp(dataset: str) -> tuple[dict[str, Any], str]:
+    """What tells one build of a dataset from another, and the id of its env. A rebuild
+    from the same recipe on another machine gave other data, sometimes with the same episode
+    and step counts (a halfcheetah episode always lasts 1000 steps), hence the mean return."""
     import numpy as np
 
     from oppo_sb.errors import OPPOError
@@ -98,8 +98,16 @@ def data_stamp(dataset: str) -> dict[str, Any]:
     except OPPOError as exc:  # unknown id or alias, not built: one line, not a traceback
         raise SystemExit(str(exc)) from None
     returns = [float(np.sum(e.rewards)) for e in data.iterate_episodes()]
-    return {"episodes": int(data.total_episodes), "steps": int(data.total_steps),
-            "return_mean": round(float(np.mean(returns)), 1)}
+    return ({"episodes": int(data.total_episodes), "steps": int(data.total_steps),
+             "return_mean": round(float(np.mean(returns)), 1)}, data.spec.env_spec.id)
+
+
+def cannot_run(method: str, env_id: str) -> str | None:
+    """Why ``method`` cannot be scored on ``env_id``'s dataset, or None."""
+    if method == "dt+r" and local_env(env_id):
+        return ("DT acts through d3rlpy's stateful wrapper, which cannot leave d3rlpy's "
+                "environment; use bc or iql+r there")
+    return None
 
 
 def check_same_data(rows: list[dict[str, Any]], dataset: str, stamp: dict[str, Any],
@@ -451,9 +459,9 @@ def job_d3rlpy(spec: RunSpec) -> list[dict[str, Any]]:
     source = load_minari(spec.dataset)
     env_id = source.spec.env_spec.id
     here = local_env(env_id)  # d3rlpy exports its policy, evaluated in this environment
-    if here and spec.method == "dt+r":
-        raise SystemExit(f"dt+r on {spec.dataset}: DT acts through d3rlpy's stateful wrapper, "
-                         "which cannot leave d3rlpy's environment; use bc or iql+r there")
+    reason = cannot_run(spec.method, env_id)
+    if reason:
+        raise SystemExit(f"{spec.method} on {spec.dataset}: {reason}")
     extra: dict[str, Any] = {}
     started = time.perf_counter()
     if spec.method == "iql+rpsi":
@@ -517,14 +525,19 @@ def command_run(args: argparse.Namespace) -> None:
             raise SystemExit(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
     rows = load_results(args.results)
     done = {RunSpec.of(r).key for r in rows if r["method"] in METHODS}
-    stamps = {d: data_stamp(d) for d in args.datasets.split(",")}
+    facts = {d: data_stamp(d) for d in args.datasets.split(",")}
+    stamps = {d: stamp for d, (stamp, _) in facts.items()}
     for dataset, stamp in stamps.items():
         check_same_data(rows, dataset, stamp, args.results)
-    specs = []
+    specs, refused = [], {}  # refused: one line per method and dataset, in order
     for dataset, method, labels, variant, seed in itertools.product(
             stamps, methods, [int(n) for n in args.labels.split(",")], args.variant or [""],
             [int(s) for s in args.seeds.split(",")]):
         if variant and method != "oppo":
+            continue
+        reason = cannot_run(method, facts[dataset][1])
+        if reason:
+            refused.setdefault(f"skip {method} on {dataset}: {reason}", None)
             continue
         spec = RunSpec(method, dataset, seed, args.steps, labels, variant, args.preset,
                        args.segment_len, args.horizon, stamps[dataset], args.threads,
@@ -535,6 +548,8 @@ def command_run(args: argparse.Namespace) -> None:
             print(f"skip {method} {dataset} seed {seed} (in {args.results})", flush=True)
             continue
         specs.append(spec)
+    for line in refused:
+        print(line, flush=True)
     print(f"{len(specs)} runs to do", flush=True)
 
     def say(line: str) -> None:

@@ -6,6 +6,7 @@ import importlib.util
 import json
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -66,12 +67,14 @@ def test_a_dataset_stamp_counts_and_averages_its_episodes(monkeypatch):
 
     class Data:
         total_episodes, total_steps = 2, 5
+        spec = SimpleNamespace(env_spec=SimpleNamespace(id="Hopper-v5"))
 
         def iterate_episodes(self):
             return iter([Episode([1.0, 2.0]), Episode([3.0, 4.0, 5.04])])
 
     monkeypatch.setattr(oppo_sb.minari_io, "load_minari", lambda spec: Data())
-    assert harness.data_stamp("x") == {"episodes": 2, "steps": 5, "return_mean": 7.5}
+    assert harness.data_stamp("x") == ({"episodes": 2, "steps": 5, "return_mean": 7.5},
+                                       "Hopper-v5")
 
 
 def test_an_unknown_dataset_is_one_line(tmp_path, monkeypatch):
@@ -178,6 +181,32 @@ def test_unknown_method_is_refused(bad, tmp_path, monkeypatch):
                                       str(tmp_path / "r.jsonl")])
     with pytest.raises(SystemExit, match="unknown method"):
         harness.main()
+
+
+def test_dt_on_a_manipulation_dataset_is_refused_before_the_grid_starts(tmp_path, monkeypatch,
+                                                                          capsys):
+    monkeypatch.setattr(harness, "data_stamp", lambda dataset: (
+        {"episodes": 1, "steps": 1}, "oppo_sb/Lift-v0" if "lift" in dataset else "Hopper-v5"))
+    ran = []
+
+    def job_command(spec):
+        ran.append(spec)
+        return [], {}
+
+    monkeypatch.setattr(harness, "job_command", job_command)
+    monkeypatch.setattr(harness, "launch", lambda argv, env: [])
+    monkeypatch.setattr(sys, "argv", [
+        "harness.py", "run", "--datasets", "oppo-sb/lift/mixed-v0,hopper-medium", "--methods",
+        "dt+r,bc", "--seeds", "0,1", "--scheduler", "local", "--results",
+        str(tmp_path / "r.jsonl")])
+    harness.main()
+    out = capsys.readouterr().out.splitlines()
+    assert [line for line in out if line.startswith("skip")] == [
+        "skip dt+r on oppo-sb/lift/mixed-v0: DT acts through d3rlpy's stateful wrapper, which "
+        "cannot leave d3rlpy's environment; use bc or iql+r there"]
+    assert "6 runs to do" in out
+    assert sorted((s.method, s.dataset) for s in ran) == sorted(
+        [("bc", "oppo-sb/lift/mixed-v0")] * 2 + [(m, "hopper-medium") for m in ("dt+r", "bc")] * 2)
 
 
 def test_manipulation_rows_get_a_success_table(tmp_path):

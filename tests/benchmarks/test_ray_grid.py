@@ -38,6 +38,10 @@ JOB = textwrap.dedent('''
     behaviour = json.loads(os.environ["FAKE_BEHAVIOUR"]).get(str(spec["seed"]), "ok")
     if behaviour == "fail":
         sys.exit("error: no such dataset on this node")
+    if behaviour == "meet":  # wait (up to 60 s) until the other seed has started too
+        while time.time() < start + 60 and len({json.loads(line)["seed"]
+                                                for line in open(log)}) < 2:
+            time.sleep(0.1)
     time.sleep(30 if behaviour == "hang-first" and attempt == 1 else 3)
     print(json.dumps([{**spec, "score": 1.0, "normalized": 1.0, "end": time.time(),
                        "start": start}]))
@@ -62,7 +66,8 @@ def grid(tmp_path, monkeypatch, seeds, behaviour=None, address=None, scheduler="
     log = tmp_path / "attempts.jsonl"
     monkeypatch.setenv("FAKE_LOG", str(log))
     monkeypatch.setenv("FAKE_BEHAVIOUR", json.dumps(behaviour or {}))
-    monkeypatch.setattr(harness, "data_stamp", lambda dataset: {"episodes": 1, "steps": 1})
+    monkeypatch.setattr(harness, "data_stamp",
+                        lambda dataset: ({"episodes": 1, "steps": 1}, "Hopper-v5"))
 
     def job_command(spec):
         import dataclasses
@@ -89,13 +94,16 @@ def attempts(log: Path) -> list[dict]:
 
 def test_a_grid_runs_on_both_nodes_and_each_row_lands_once(cluster, tmp_path, monkeypatch,
                                                           capsys):
-    args, results, log = grid(tmp_path, monkeypatch, [0, 1])
+    # Each run waits for the other to start, so under load a slow second worker still
+    # overlaps; run one after the other, the first would wait 60 s and the check fail.
+    args, results, log = grid(tmp_path, monkeypatch, [0, 1], {"0": "meet", "1": "meet"})
     args.address = cluster.address
     harness.command_run(args)
     rows = rows_of(results)
     assert sorted(r["seed"] for r in rows) == [0, 1]
     a, b = rows
     assert a["start"] < b["end"] and b["start"] < a["end"]  # at once: one CPU per node
+    assert max(a["end"], b["end"]) - min(a["start"], b["start"]) < 50
     assert "Ray: 2 node(s), 2 CPUs" in capsys.readouterr().out
     harness.command_run(args)  # a rerun skips the finished rows
     assert len(rows_of(results)) == 2 and len(attempts(log)) == 2
