@@ -53,22 +53,22 @@ def baseline_mode(model: OPPO) -> Iterator[None]:
     fast_dropout, policy_forward = nets_module.dropout, model.policy.forward
     set_training, optimizer = oppo_module._set_training, model.optimizer
 
-    def full_forward(*args: object, last_only: bool = False) -> torch.Tensor:
-        return policy_forward(*args)[:, -1:]  # type: ignore[arg-type]
+    def full_forward(*args: object) -> torch.Tensor:
+        return policy_forward(*args)[:, -1]  # type: ignore[arg-type]
 
     plain = torch.optim.AdamW(optimizer.param_groups[0]["params"],
                               lr=optimizer.param_groups[0]["lr"],
                               weight_decay=optimizer.param_groups[0]["weight_decay"])
     nets_module.dropout = lambda x, p, training: F.dropout(x, p, training)  # type: ignore
     oppo_module._set_training = lambda module, training: module.train(training)
-    model.policy.forward = full_forward  # type: ignore[method-assign]
+    model.policy.act = full_forward  # type: ignore[method-assign]
     model.optimizer = plain
     try:
         yield
     finally:
         nets_module.dropout = fast_dropout
         oppo_module._set_training = set_training
-        model.policy.forward = policy_forward  # type: ignore[method-assign]
+        del model.policy.act  # the class's method again
         model.optimizer = optimizer
 
 

@@ -7,6 +7,9 @@ Masks are boolean with True marking a real (non-padded) step; None means no step
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -194,7 +197,11 @@ class HindsightEncoder(nn.Module):
 
 
 class ContextPolicy(nn.Module):
-    """pi(a | s, z): causal transformer over (z, s_t, a_t) per step; a_t read at s_t's token."""
+    """pi(a | s, z): causal transformer over (z, s_t, a_t) per step; a_t read at s_t's token.
+
+    :meth:`forward` serves training and analysis; :meth:`act` is the same function of its
+    inputs for acting only (the newest step's action, dropout off, no autograd), written as
+    few tensor operations as it takes (see its docstring)."""
 
     def __init__(self, obs_dim: int, act_dim: int, cfg: OPPOConfig,
                  action_low: torch.Tensor, action_high: torch.Tensor) -> None:
@@ -209,6 +216,10 @@ class ContextPolicy(nn.Module):
         self.register_buffer("action_scale", (action_high - action_low) / 2)
         self.register_buffer("action_bias", (action_high + action_low) / 2)
         init_weights(self, cfg.init)
+        self._weights: list[torch.Tensor] = []  # act's plan (not in the state_dict)
+        self._plan: tuple[Any, tuple[Any, ...]] = ((), ())
+        self._generation = 0  # counts weights_changed() calls
+        self._bias: torch.Tensor | None = None
 
     def forward(self, states: torch.Tensor, actions: torch.Tensor, z: torch.Tensor,
                 timesteps: torch.Tensor, mask: torch.Tensor | None,
@@ -226,3 +237,127 @@ class ContextPolicy(nn.Module):
         else:
             state_tokens = self.body(e.drop(e.ln(x)), valid).view(B, T, 3, -1)[:, :, 1]
         return torch.tanh(self.head(state_tokens).float()) * self.action_scale + self.action_bias
+
+    @torch.inference_mode()
+    def act(self, states: torch.Tensor, actions: torch.Tensor, z: torch.Tensor,
+            timesteps: torch.Tensor, mask: torch.Tensor | None,
+            arithmetic: Callable[..., torch.Tensor] | None = None) -> torch.Tensor:
+        """The newest step's action (B, A): ``forward(..., last_only=True)[:, -1]`` in eval
+        mode, to float rounding, for acting only. Faster at acting's small sizes: it multiplies
+        by contiguous transposed copies of the weights (MKL's small products ran up to 2.8x
+        faster on that layout), attends with three products instead of SDPA (whose CPU kernels
+        cost about three times as much at these sizes), leaves out the newest action token (no
+        earlier token sees it) and reads no module attribute per step.
+
+        The copies are rebuilt when a weight's version counter or storage moves and after
+        :meth:`weights_changed`, so acting follows training. A fused optimizer's step moves
+        neither (OPPO's own optimizer calls :meth:`weights_changed` from a step hook), nor
+        does a write through ``.data``: after those, call it yourself. ``arithmetic``
+        replaces :func:`acting_forward`, same signature (``OPPO(compile=True)`` passes it
+        compiled)."""
+        run = acting_forward if arithmetic is None else arithmetic
+        return run(self._acting_plan(), self._causal_bias(3 * states.shape[1] - 1, z), states,
+                   actions, z, timesteps, mask)
+
+    def weights_changed(self) -> None:
+        """Tell :meth:`act` that the weights changed where their version counters do not
+        show it: a fused optimizer's step writes in place without bumping them (OPPO's own
+        optimizer calls this from a step hook)."""
+        self._generation += 1
+
+    def _acting_plan(self) -> tuple[Any, ...]:
+        """What :meth:`act` reads: each Linear as (weight transposed and contiguous, bias),
+        each LayerNorm as (weight, bias, eps); rebuilt after any weight changes."""
+        if not self._weights:
+            self._weights = [m.weight for m in self.modules() if isinstance(m, nn.Linear)]
+        key = (self._generation, [(w._version, w.data_ptr()) for w in self._weights])
+        if key == self._plan[0]:
+            return self._plan[1]
+
+        def linear(m: nn.Module) -> tuple[torch.Tensor, torch.Tensor]:
+            assert isinstance(m, nn.Linear) and m.bias is not None
+            return m.weight.detach().t().contiguous(), m.bias.detach()
+
+        def norm(m: nn.Module) -> tuple[Any, ...]:
+            assert isinstance(m, nn.LayerNorm)
+            return m.weight.detach(), m.bias.detach(), m.eps
+
+        def layer(b: nn.Module) -> tuple[Any, ...]:
+            assert isinstance(b, Block)
+            return (norm(b.ln1), linear(b.attn.qkv), linear(b.attn.proj), norm(b.ln2),
+                    linear(b.mlp[0]), linear(b.mlp[2]), b.attn.n_head,
+                    torch.relu_ if isinstance(b.mlp[1], nn.ReLU) else F.gelu)
+
+        blocks = [layer(b) for b in self.body.blocks]
+        e = self.embed
+        plan = (linear(self.context), linear(e.state), linear(e.action),
+                e.timestep.weight.detach(), norm(e.ln), blocks, norm(self.body.ln_f),
+                linear(self.head), self.action_scale, self.action_bias)
+        self._plan = (key, plan)
+        return plan
+
+    def _causal_bias(self, n: int, like: torch.Tensor) -> torch.Tensor:
+        """(n, n): 0 where a query may attend, -inf above the diagonal (cached)."""
+        bias = self._bias
+        if bias is None or bias.shape[0] != n or bias.dtype != like.dtype \
+                or bias.device != like.device:
+            bias = self._bias = torch.full((n, n), float("-inf"), dtype=like.dtype,
+                                           device=like.device).triu_(1)
+        return bias
+
+
+def acting_forward(plan: tuple[Any, ...], bias: torch.Tensor, states: torch.Tensor,
+                   actions: torch.Tensor, z: torch.Tensor, timesteps: torch.Tensor,
+                   mask: torch.Tensor | None) -> torch.Tensor:
+    """:meth:`ContextPolicy.act`'s arithmetic on its plan and its (n, n) causal ``bias`` (a
+    free function of tensors, so ``torch.compile`` takes the weights as inputs and follows
+    training)."""
+    context, state, action, time_table, ln, blocks, ln_f, head, scale, shift = plan
+    B, T, _ = states.shape
+    D = time_table.shape[1]
+    n = 3 * T - 1  # tokens up to the newest state token, the query
+    tokens = torch.stack((_matmul(context, z).unsqueeze(1).expand(B, T, D),
+                          _matmul(state, states), _matmul(action, actions)), 2)
+    tokens = tokens + torch.embedding(time_table, timesteps).unsqueeze(2)  # fp32 in autocast
+    x = torch.layer_norm(tokens.view(B, 3 * T, D)[:, :n], (D,), *ln).view(B * n, D)
+    if mask is not None:  # as Transformer.forward: a padded query attends to itself only
+        valid = mask.repeat_interleave(3, dim=1)[:, None, :n]
+        bias = bias.masked_fill(~(valid | torch.eye(n, dtype=torch.bool, device=x.device)),
+                                float("-inf")).repeat_interleave(blocks[0][6], dim=0)
+    for depth, (ln1, qkv, proj, ln2, fc1, fc2, heads, activation) in enumerate(blocks):
+        dh = D // heads
+        parts = torch.addmm(qkv[1], torch.layer_norm(x, (D,), *ln1), qkv[0])
+        if heads == 1:
+            q, k, v = parts.view(B, n, 3, D).unbind(2)
+        else:
+            q, k, v = parts.view(B, n, 3, heads, dh).permute(2, 0, 3, 1, 4).reshape(
+                3, B * heads, n, dh).unbind(0)
+        rows = n
+        if depth == len(blocks) - 1:  # the last block computes the query's row only
+            rows, q, bias = 1, q[:, -1:], bias[..., -1:, :]
+            x = x.view(B, n, D)[:, -1]
+        y = _attend(q, k, v, bias, dh ** -0.5)
+        if heads > 1:
+            y = y.view(B, heads, rows, dh).transpose(1, 2)
+        # Residuals out of place, as the module adds them: under autocast the stream stays fp32.
+        x = x + torch.addmm(proj[1], y.reshape(B * rows, D), proj[0])
+        hidden = activation(torch.addmm(fc1[1], torch.layer_norm(x, (D,), *ln2), fc1[0]))
+        x = x + torch.addmm(fc2[1], hidden, fc2[0])
+    x = torch.layer_norm(x, (D,), *ln_f)
+    return torch.tanh(torch.addmm(head[1], x, head[0]).float()) * scale + shift
+
+
+def _attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, bias: torch.Tensor,
+            scale: float) -> torch.Tensor:
+    """softmax(q k^T scale + bias) v for q (G, rows, d), k and v (G, n, d), bias broadcast to
+    (G, rows, n); one group (batch 1, one head) runs as cheaper 2-D products."""
+    if q.shape[0] == 1:
+        scores = torch.addmm(bias.reshape(-1, bias.shape[-1]), q[0], k[0].t(), alpha=scale)
+        return torch.mm(scores.softmax(-1), v[0]).unsqueeze(0)
+    return torch.bmm(torch.baddbmm(bias, q, k.transpose(1, 2), alpha=scale).softmax(-1), v)
+
+
+def _matmul(linear: tuple[torch.Tensor, torch.Tensor], x: torch.Tensor) -> torch.Tensor:
+    """A Linear, as (transposed weight, bias), on x (..., in)."""
+    out = torch.addmm(linear[1], x.reshape(-1, x.shape[-1]), linear[0])
+    return out.view(*x.shape[:-1], out.shape[-1])

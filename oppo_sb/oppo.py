@@ -36,7 +36,7 @@ from oppo_sb.device import autocast, resolve_device, resolve_precision
 from oppo_sb.errors import OPPOError
 from oppo_sb.history import ContextBuffer
 from oppo_sb.minari_io import as_trajectory_dataset
-from oppo_sb.nets import ContextPolicy, HindsightEncoder
+from oppo_sb.nets import ContextPolicy, HindsightEncoder, acting_forward
 from oppo_sb.preferences import PreferenceSet, as_preference_set
 from oppo_sb.save_util import Field, apply_fields, dump_fields, read_declared, write_model
 
@@ -217,6 +217,9 @@ class OPPO:
                                            weight_decay=cfg.weight_decay, fused=True)
         self.z_optimizer = torch.optim.AdamW([self.z_star], lr=cfg.z_star_lr,
                                              weight_decay=cfg.z_star_weight_decay, fused=True)
+        # The fused step bumps no version counter: tell the policy's acting copies.
+        policy = self.policy
+        self.optimizer.register_step_post_hook(lambda *_: policy.weights_changed())
 
     # ------------------------------------------------------------------ SB3 model interface
     def get_env(self) -> VecEnv | None:
@@ -632,18 +635,20 @@ class OPPO:
         z = z.expand(batch.states.shape[0], -1)
         with autocast(self.device, self.precision):
             predicted = self._acting_policy(batch.states, batch.actions, z, batch.timesteps,
-                                            batch.attention_mask, last_only=True)
-        return predicted[:, -1].cpu().numpy()
+                                            batch.attention_mask)
+        return predicted.cpu().numpy()
 
-    def _acting_policy(self, *args: Any, **kwargs: Any) -> torch.Tensor:
-        """The policy's forward, compiled when ``compile=True`` (weights stay graph inputs, so
-        training between calls is followed)."""
+    def _acting_policy(self, states: torch.Tensor, actions: torch.Tensor, z: torch.Tensor,
+                       timesteps: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        """The newest step's actions (B, A): the policy's :meth:`~ContextPolicy.act`, its
+        arithmetic compiled when ``compile=True`` (weights stay graph inputs, so training
+        between calls is followed)."""
         if not self.compile:
-            return self.policy(*args, **kwargs)
+            return self.policy.act(states, actions, z, timesteps, mask)
         if self._compiled_policy is None:
-            self._compiled_policy = torch.compile(self.policy, dynamic=False)
+            self._compiled_policy = torch.compile(acting_forward, dynamic=False)
         try:
-            return self._compiled_policy(*args, **kwargs)
+            return self.policy.act(states, actions, z, timesteps, mask, self._compiled_policy)
         except Exception as exc:
             from torch._dynamo.exc import BackendCompilerFailed
             from torch._inductor.exc import InductorError

@@ -1,3 +1,6 @@
+import dataclasses
+
+import pytest
 import torch
 
 from oppo_sb import OPPOConfig
@@ -105,3 +108,49 @@ def test_no_padding_given_as_none_equals_an_all_true_mask():
     assert torch.allclose(pol(s, a, z, t, m), pol(s, a, z, t, None), atol=1e-6)
     assert torch.allclose(pol(s, a, z, t, m, last_only=True),
                           pol(s, a, z, t, None, last_only=True), atol=1e-6)
+
+
+@pytest.mark.parametrize("heads,activation,batch", [(1, "relu", 1), (1, "relu", 3),
+                                                    (2, "gelu", 1), (4, "relu", 3)])
+def test_act_equals_the_last_step_of_the_forward(heads, activation, batch):
+    cfg = dataclasses.replace(CFG, policy_heads=heads, activation=activation, dropout=0.1)
+    pol = ContextPolicy(5, 2, cfg, -torch.ones(2), torch.ones(2))
+    s, a, t, m = _inputs(B=batch, T=7)
+    z = torch.randn(batch, 4)
+    m[0, :4] = False  # a padded start, as the first steps of an episode
+    for mask in (m, None):
+        acted = pol.act(s, a, z, t, mask)  # dropout off whatever the module's mode
+        assert acted.shape == (batch, 2)
+        assert torch.allclose(acted, pol.eval()(s, a, z, t, mask, last_only=True)[:, -1],
+                              atol=1e-6)
+        pol.train()
+    short = pol.act(s[:, :1], a[:, :1], z, t[:, :1], None)  # one step: a single token
+    assert torch.allclose(short, pol.eval()(s[:, :1], a[:, :1], z, t[:, :1], None)[:, -1],
+                          atol=1e-6)
+
+
+def test_act_follows_every_change_of_the_weights():
+    pol = ContextPolicy(5, 2, CFG, -torch.ones(2), torch.ones(2)).eval()
+    s, a, t, _ = _inputs()
+    z = torch.randn(3, 4)
+    before = pol.act(s, a, z, t, None)
+    optimizer = torch.optim.AdamW(pol.parameters(), lr=0.05, fused=True)
+    pol(s, a, z, t, None).square().sum().backward()
+    optimizer.step()  # in place, as training does, and with no version counter bumped,
+    pol.weights_changed()  # so act is told (OPPO's optimizer tells it from a step hook)
+    stepped = pol.act(s, a, z, t, None)
+    assert not torch.allclose(stepped, before, atol=1e-4)
+    assert torch.allclose(stepped, pol(s, a, z, t, None, last_only=True)[:, -1], atol=1e-6)
+    other = ContextPolicy(5, 2, dataclasses.replace(CFG, init="torch"), -torch.ones(2),
+                          torch.ones(2)).eval()
+    with torch.no_grad():
+        pol.head.bias.add_(1.0)  # any in-place change bumps the version counter
+        pol.embed.state.weight.mul_(2.0)
+    assert torch.allclose(pol.act(s, a, z, t, None), pol(s, a, z, t, None, last_only=True)[:, -1],
+                          atol=1e-6)
+    pol.load_state_dict(other.state_dict())  # as OPPO.load does
+    assert torch.allclose(pol.act(s, a, z, t, None), other.act(s, a, z, t, None), atol=1e-6)
+    pol.double()  # new storage: the copies are made again
+    s, a, z = s.double(), a.double(), z.double()
+    assert torch.allclose(pol.act(s, a, z, t, None), pol(s, a, z, t, None, last_only=True)[:, -1],
+                          atol=1e-12)

@@ -203,3 +203,20 @@ def test_a_constant_encoder_rate_leaves_only_the_policy_warming_up(env, dataset,
     model.learn(dataset, prefs, 1, log_interval=0, reset_num_timesteps=False)
     for a, b in zip(model.policy.parameters(), again.policy.parameters(), strict=True):
         assert torch.equal(a, b)
+
+
+def test_predict_acts_with_the_weights_training_left(trained, dataset, prefs, tmp_path):
+    """The fused optimizer bumps no version counter; acting must still see its steps."""
+    obs = np.random.default_rng(0).uniform(-1, 1, (trained.config.context_len + 2, 2))
+    obs = obs.astype(np.float32)
+
+    def actions(model: OPPO) -> np.ndarray:
+        model.reset()
+        return np.stack([model.predict(o)[0] for o in obs])
+
+    before = actions(trained)
+    trained.learn(dataset, prefs, total_steps=10, reset_num_timesteps=False)
+    after = actions(trained)
+    assert not np.allclose(after, before, atol=1e-4)
+    np.testing.assert_allclose(after, actions(OPPO.load(trained.save(tmp_path / "m"))),
+                               atol=1e-6)
