@@ -245,9 +245,9 @@ class ContextPolicy(nn.Module):
         """The newest step's action (B, A): ``forward(..., last_only=True)[:, -1]`` in eval
         mode, to float rounding, for acting only. Faster at acting's small sizes: it multiplies
         by contiguous transposed copies of the weights (MKL's small products ran up to 2.8x
-        faster on that layout), attends with three products instead of SDPA (whose CPU kernels
-        cost about three times as much at these sizes), leaves out the newest action token (no
-        earlier token sees it) and reads no module attribute per step.
+        faster on that layout), attends with three plain products on a cached causal bias (a
+        little faster than SDPA at these sizes, and no mask built per call), leaves out the
+        newest action token (no earlier token sees it) and reads no module attribute per step.
 
         The copies are rebuilt when a weight's version counter or storage moves and after
         :meth:`weights_changed`, so acting follows training. A fused optimizer's step moves

@@ -127,10 +127,12 @@ class OPPO:
         or ``"bf16"`` (matrix products under bf16 autocast; weights, optimiser state and losses
         stay fp32). Chosen per machine: a model file records what it was trained with, and
         loads in whatever ``precision`` the new machine resolves
-    :param compile: run ``predict``'s network through ``torch.compile`` (inductor; needs a C++
-        compiler). Acting only: each new batch size, and a history with or without padding,
-        compiles once (16 to 36 s measured on a 2-core CPU) before acting faster; training
-        stays eager, which measured faster than compiled (README, "Speed and memory")
+    :param compile: run ``predict``'s arithmetic through ``torch.compile`` (inductor; needs a
+        C++ compiler). Acting only: each new batch size, and a history with or without
+        padding, compiles once (22 to 29 s measured on a 2-core CPU); on that CPU it then
+        acts level with eager (0.98x to 1.05x), so it is kept for GPUs (not measured there
+        yet); training stays eager, which measured faster than compiled (README, "Speed and
+        memory")
     :param verbose: 1 prints SB3 log tables to stdout
     :param tensorboard_log: folder for tensorboard logs, or None
     """
