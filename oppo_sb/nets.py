@@ -122,18 +122,23 @@ class Transformer(nn.Module):
         With ``query`` the last block computes that one position only: (B, 1, D)."""
         attn_mask = None
         if valid is not None:
-            n = x.shape[1]
-            eye = torch.eye(n, dtype=torch.bool, device=x.device)
-            # A padded query may attend to itself only, so no row is fully masked (NaN-free);
-            # real queries never see padded keys.
-            allowed = valid[:, None, None, :] | eye
+            allowed = attendable(valid)[:, None]
             if self.causal:
+                n = x.shape[1]
                 allowed = allowed & torch.ones(n, n, dtype=torch.bool, device=x.device).tril()
             attn_mask = allowed
         last = len(self.blocks) - 1
         for depth, block in enumerate(self.blocks):
             x = block(x, attn_mask, self.causal, query if depth == last else None)
         return self.ln_f(x)
+
+
+def attendable(valid: torch.Tensor) -> torch.Tensor:
+    """(B, N) valid steps -> (B, N, N): which keys each query may see. A padded query attends
+    to itself only, so no row is fully masked (NaN-free); real queries never see padded keys.
+    Causality is applied on top by the caller."""
+    n = valid.shape[1]
+    return valid[:, None, :] | torch.eye(n, dtype=torch.bool, device=valid.device)
 
 
 class _Embedder(nn.Module):
@@ -200,8 +205,8 @@ class ContextPolicy(nn.Module):
     """pi(a | s, z): causal transformer over (z, s_t, a_t) per step; a_t read at s_t's token.
 
     :meth:`forward` serves training and analysis; :meth:`act` is the same function of its
-    inputs for acting only (the newest step's action, dropout off, no autograd), written as
-    few tensor operations as it takes (see its docstring)."""
+    inputs for acting only (the newest step's action, dropout off, no autograd), written for
+    acting's small sizes (see its docstring)."""
 
     def __init__(self, obs_dim: int, act_dim: int, cfg: OPPOConfig,
                  action_low: torch.Tensor, action_high: torch.Tensor) -> None:
@@ -216,7 +221,8 @@ class ContextPolicy(nn.Module):
         self.register_buffer("action_scale", (action_high - action_low) / 2)
         self.register_buffer("action_bias", (action_high + action_low) / 2)
         init_weights(self, cfg.init)
-        self._weights: list[torch.Tensor] = []  # act's plan (not in the state_dict)
+        # act's plan, rebuilt when these weights change (plain attributes, not in state_dict)
+        self._weights = [m.weight for m in self.modules() if isinstance(m, nn.Linear)]
         self._plan: tuple[Any, tuple[Any, ...]] = ((), ())
         self._generation = 0  # counts weights_changed() calls
         self._bias: torch.Tensor | None = None
@@ -268,8 +274,6 @@ class ContextPolicy(nn.Module):
     def _acting_plan(self) -> tuple[Any, ...]:
         """What :meth:`act` reads: each Linear as (weight transposed and contiguous, bias),
         each LayerNorm as (weight, bias, eps); rebuilt after any weight changes."""
-        if not self._weights:
-            self._weights = [m.weight for m in self.modules() if isinstance(m, nn.Linear)]
         key = (self._generation, [(w._version, w.data_ptr()) for w in self._weights])
         if key == self._plan[0]:
             return self._plan[1]
@@ -320,10 +324,10 @@ def acting_forward(plan: tuple[Any, ...], bias: torch.Tensor, states: torch.Tens
                           _matmul(state, states), _matmul(action, actions)), 2)
     tokens = tokens + torch.embedding(time_table, timesteps).unsqueeze(2)  # fp32 in autocast
     x = torch.layer_norm(tokens.view(B, 3 * T, D)[:, :n], (D,), *ln).view(B * n, D)
-    if mask is not None:  # as Transformer.forward: a padded query attends to itself only
-        valid = mask.repeat_interleave(3, dim=1)[:, None, :n]
-        bias = bias.masked_fill(~(valid | torch.eye(n, dtype=torch.bool, device=x.device)),
-                                float("-inf")).repeat_interleave(blocks[0][6], dim=0)
+    if mask is not None:  # the keys Transformer.forward allows, one (n, n) per head
+        heads = blocks[0][6]
+        allowed = attendable(mask.repeat_interleave(3, dim=1)[:, :n])
+        bias = bias.masked_fill(~allowed, float("-inf")).repeat_interleave(heads, dim=0)
     for depth, (ln1, qkv, proj, ln2, fc1, fc2, heads, activation) in enumerate(blocks):
         dh = D // heads
         parts = torch.addmm(qkv[1], torch.layer_norm(x, (D,), *ln1), qkv[0])

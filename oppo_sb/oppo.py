@@ -645,12 +645,11 @@ class OPPO:
         """The newest step's actions (B, A): the policy's :meth:`~ContextPolicy.act`, its
         arithmetic compiled when ``compile=True`` (weights stay graph inputs, so training
         between calls is followed)."""
-        if not self.compile:
-            return self.policy.act(states, actions, z, timesteps, mask)
-        if self._compiled_policy is None:
+        if self.compile and self._compiled_policy is None:
             self._compiled_policy = torch.compile(acting_forward, dynamic=False)
         try:
-            return self.policy.act(states, actions, z, timesteps, mask, self._compiled_policy)
+            return self.policy.act(states, actions, z, timesteps, mask,
+                                   self._compiled_policy if self.compile else None)
         except Exception as exc:
             from torch._dynamo.exc import BackendCompilerFailed
             from torch._inductor.exc import InductorError
