@@ -7,14 +7,22 @@ matches OPPO's policy.
 
     .venv-d3rlpy/bin/python benchmarks/d3rlpy_baselines.py iql oppo-sb/hopper/medium-v0 \
         --seed 0 --steps 5000 --episodes 10
+
+With ``--checkpoint FILE --checkpoint-every N`` the training state (networks, optimisers,
+learning-rate schedules, d3rlpy's step counter and the numpy, torch and Python random
+streams) is saved every N steps, and a rerun resumes from the last save: the same result as
+one uninterrupted run (d3rlpy draws its batches from numpy's global stream).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import random
 import time
 import warnings
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -96,6 +104,68 @@ def load(dataset_id: str, make_env: bool = True) -> tuple[Any, Any]:
     return dataset, gym.make(source.spec.env_spec.id) if make_env else None
 
 
+def _random_state() -> dict[str, Any]:
+    import torch
+
+    kind, keys, pos, has_gauss, gauss = np.random.get_state()
+    version, state, gauss_next = random.getstate()
+    return {"numpy": [kind, keys.tolist(), pos, has_gauss, gauss],
+            "torch": torch.get_rng_state().tolist(),
+            "python": [version, list(state), gauss_next]}
+
+
+def _set_random_state(saved: dict[str, Any]) -> None:
+    import torch
+
+    kind, keys, pos, has_gauss, gauss = saved["numpy"]
+    np.random.set_state((kind, np.asarray(keys, dtype=np.uint32), pos, has_gauss, gauss))
+    torch.set_rng_state(torch.tensor(saved["torch"], dtype=torch.uint8))
+    version, state, gauss_next = saved["python"]
+    random.setstate((version, tuple(state), gauss_next))
+
+
+def train(algo: Any, dataset: Any, steps: int, checkpoint: Path | None, every: int) -> float:
+    """Fit ``steps`` gradient steps in chunks of ``every``, saving after each chunk to
+    ``checkpoint`` (its ``.json`` names the current weights file, written last, so a run
+    killed mid-save resumes from the previous one). Returns the training wall time, summed
+    over sittings."""
+    import d3rlpy
+
+    meta_file = checkpoint.with_suffix(".json") if checkpoint else None
+    done, wall = 0, 0.0
+    if meta_file is not None and meta_file.exists():
+        meta = json.loads(meta_file.read_text())
+        if meta["steps"] != steps:
+            raise SystemExit(f"{checkpoint} belongs to a {meta['steps']}-step run; delete "
+                             f"{meta_file.name} to start this one again")
+        algo.build_with_dataset(dataset)
+        algo.load_model(str(meta_file.with_name(meta["weights"])))
+        algo.set_grad_step(meta["step"])
+        _set_random_state(meta["random"])
+        done, wall = meta["step"], meta["wall_s"]
+    chunk = every if every > 0 else steps
+    while done < steps:
+        n = min(chunk, steps - done)
+        started = time.perf_counter()
+        algo.fit(dataset, n_steps=n, n_steps_per_epoch=n, show_progress=False,
+                 logger_adapter=d3rlpy.logging.NoopAdapterFactory(), save_interval=10**9)
+        wall += time.perf_counter() - started
+        done += n
+        if meta_file is not None:
+            weights = meta_file.with_name(f"{meta_file.stem}-{done}.pt")
+            algo.save_model(str(weights))
+            meta = {"steps": steps, "step": done, "wall_s": wall, "weights": weights.name,
+                    "random": _random_state()}
+            tmp = meta_file.with_suffix(".json.tmp")
+            tmp.write_text(json.dumps(meta))
+            previous = (json.loads(meta_file.read_text())["weights"]
+                        if meta_file.exists() else None)
+            os.replace(tmp, meta_file)
+            if previous and previous != weights.name:
+                meta_file.with_name(previous).unlink(missing_ok=True)
+    return wall
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("algo", choices=("iql", "bc", "dt"))
@@ -107,6 +177,11 @@ def main() -> None:
     parser.add_argument("--save-policy", default=None,
                         help="write the greedy policy as TorchScript (.pt), for evaluation "
                              "where d3rlpy's environment cannot make the env; not for DT")
+    parser.add_argument("--checkpoint", type=Path, default=None,
+                        help="save the training state here (a .json beside its weights); "
+                             "a rerun resumes from it")
+    parser.add_argument("--checkpoint-every", type=int, default=0,
+                        help="steps between saves (0: once, at the end)")
     parser.add_argument("--eval-seed", type=int, default=1000)
     parser.add_argument("--context-len", type=int, default=20)
     parser.add_argument("--n-layer", type=int, default=3)
@@ -124,11 +199,9 @@ def main() -> None:
         raise SystemExit("--save-policy: DT acts through a stateful wrapper; not exported")
     dataset, env = load(args.dataset, make_env=args.episodes > 0)
     algo = build(args.algo, args)
-    started = time.perf_counter()
-    common = {"n_steps": args.steps, "n_steps_per_epoch": args.steps, "show_progress": False,
-              "logger_adapter": d3rlpy.logging.NoopAdapterFactory(), "save_interval": 10**9}
-    algo.fit(dataset, **common)
-    wall = time.perf_counter() - started
+    if args.checkpoint is not None:
+        args.checkpoint.parent.mkdir(parents=True, exist_ok=True)
+    wall = train(algo, dataset, args.steps, args.checkpoint, args.checkpoint_every)
     if args.save_policy:
         algo.save_policy(args.save_policy)
     target, returns = None, []

@@ -21,10 +21,11 @@ final policy; on this project's robosuite tasks 50 episodes (seeds 1000..1049), 
 rate the table reports, d3rlpy's policy exported as TorchScript and scored here, since its
 environment cannot make those envs (DT, which acts through d3rlpy's stateful wrapper, is not
 run there). Each finished run appends one JSON line to benchmarks/results.jsonl; a rerun
-skips what is already there, and an OPPO run stopped midway resumes from its last checkpoint
-(``--checkpoint-every``, bit-exact). Rows carry their dataset's episode and step counts and mean
-return (``data``), and a run on another build of a dataset (a rebuild from the same recipe
-on another machine gave other data) is refused rather than mixed into its table. OPPO runs
+skips what is already there, and a run stopped midway (OPPO's or a d3rlpy baseline's)
+resumes from its last checkpoint (``--checkpoint-every``, bit-exact). Rows carry their
+dataset's episode and step counts and mean return (``data``), and a run on another build of
+a dataset (a rebuild from the same recipe on another machine gave other data) is refused
+rather than mixed into its table. OPPO runs
 add rows for the policy conditioned on the embedding of the best and the worst dataset
 segment (``oppo@z_high``, ``oppo@z_low``) and whole trajectory (``oppo@z_high_traj``,
 ``oppo@z_low_traj``, the paper's definition) and, for seed 0 without a variant, the z-space
@@ -473,15 +474,20 @@ def job_d3rlpy(spec: RunSpec) -> list[dict[str, Any]]:
            "--episodes", "0" if here else str(EVAL_EPISODES), "--eval-seed", str(EVAL_SEED),
            "--context-len", str(cfg.get("context_len", 20)),
            "--n-layer", str(cfg.get("n_layer", 3)), "--embed-dim", str(cfg.get("embed_dim", 128))]
-    policy_file = RUNS / slug(spec.dataset) / f"{spec.run_tag()}.pt"
+    stem = RUNS / slug(spec.dataset) / f"{spec.method}-{spec.run_tag()}"
+    policy_file = stem.with_name(stem.name + ".pt")
+    if spec.checkpoint_every:  # a rerun resumes from the last save, bit-exact
+        cmd += ["--checkpoint", str(stem), "--checkpoint-every", str(spec.checkpoint_every)]
     if here:
         policy_file.parent.mkdir(parents=True, exist_ok=True)
         cmd += ["--save-policy", str(policy_file)]
     done = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy())
     lines = [ln for ln in done.stdout.splitlines() if ln.startswith("{")]
     if done.returncode != 0 or not lines:
+        how = (f"killed by signal {-done.returncode}" if done.returncode < 0
+               else f"exit status {done.returncode}")
         tail = (done.stderr or done.stdout).strip().splitlines()[-1:]
-        raise RuntimeError(f"{' '.join(cmd)} failed: {tail}")
+        raise RuntimeError(f"{' '.join(cmd)} failed ({how}): {tail}")
     out = json.loads(lines[-1])
     returns = out["returns"]
     if here:
@@ -732,7 +738,8 @@ def main() -> None:
     run.add_argument("--gpus-per-run", type=float, default=0.0, help="GPUs a run asks Ray for")
     run.add_argument("--threads", type=int, default=1, help="torch threads per run")
     run.add_argument("--checkpoint-every", type=int, default=1000,
-                     help="OPPO runs save a checkpoint this often; a rerun resumes from it")
+                     help="every run saves a checkpoint this often (steps); a rerun "
+                          "resumes from it")
     run.add_argument("--track-best", action="store_true",
                      help="also evaluate each OPPO checkpoint and report the best (optimistic)")
     job = sub.add_parser("job")

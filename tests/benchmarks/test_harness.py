@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 
 BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"
@@ -423,3 +424,72 @@ def test_an_exported_policy_is_evaluated_here_on_the_projects_own_envs(tmp_path)
                                       "oppo_sb/PointGoal-v0")
     assert len(good) == len(bad) == harness.ROBOT_EVAL_EPISODES
     assert good.mean() > bad.mean()  # the policy's actions reach the env
+
+
+_STOP_IN_SECOND_CHUNK = """
+import runpy, sys
+from d3rlpy.algos.qlearning.base import QLearningAlgoBase
+fit, calls = QLearningAlgoBase.fit, []
+def stopping(self, *args, **kwargs):
+    calls.append(1)
+    if len(calls) == 2:
+        raise SystemExit(3)  # the session ends in the second chunk
+    return fit(self, *args, **kwargs)
+QLearningAlgoBase.fit = stopping
+sys.argv = sys.argv[1:]
+runpy.run_path(sys.argv[0], run_name="__main__")
+"""
+
+
+@pytest.mark.skipif(not harness.D3RLPY_PYTHON.exists(),
+                    reason="d3rlpy's environment (benchmarks/minari_consumers.sh) is absent")
+def test_an_interrupted_d3rlpy_baseline_resumes_bit_exact(tmp_path, minari_store, dataset):
+    import os
+    import subprocess
+
+    import torch
+
+    from oppo_sb.minari_io import write_minari
+
+    k = range(dataset.num_episodes)
+    cut = [slice(dataset.offsets[i], dataset.offsets[i + 1]) for i in k]
+    write_minari("test/toy/mixed-v0",
+                 [np.vstack([dataset.observations[c], dataset.observations[c][-1:]]) for c in cut],
+                 [dataset.actions[c] for c in cut], [dataset.rewards[c] for c in cut],
+                 "oppo_sb/PointGoal-v0")
+    script = str(BENCHMARKS / "d3rlpy_baselines.py")
+    env = {**os.environ, "MINARI_DATASETS_PATH": str(minari_store)}
+
+    def run(name, *prefix):
+        args = ["bc", "test/toy/mixed-v0", "--steps", "60", "--episodes", "0",
+                "--checkpoint", str(tmp_path / name), "--checkpoint-every", "20"]
+        return subprocess.run([str(harness.D3RLPY_PYTHON), *prefix, script, *args],
+                              capture_output=True, text=True, env=env, timeout=300)
+
+    whole = run("whole")
+    assert whole.returncode == 0, whole.stderr[-2000:]
+    stopped = run("resumed", "-c", _STOP_IN_SECOND_CHUNK)
+    assert stopped.returncode == 3
+    meta = json.loads((tmp_path / "resumed.json").read_text())
+    assert meta["step"] == 20 and sorted(p.name for p in tmp_path.glob("resumed-*.pt")) == [
+        "resumed-20.pt"]
+    resumed = run("resumed")
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert json.loads((tmp_path / "resumed.json").read_text())["step"] == 60
+
+    def tensors(saved, prefix=""):
+        items = saved.items() if isinstance(saved, dict) else (
+            enumerate(saved) if isinstance(saved, (list, tuple)) else ())
+        out = {}
+        for key, value in items:
+            if torch.is_tensor(value):
+                out[f"{prefix}{key}"] = value
+            else:
+                out.update(tensors(value, f"{prefix}{key}."))
+        return out
+
+    a = tensors(torch.load(tmp_path / "whole-60.pt", weights_only=False))
+    b = tensors(torch.load(tmp_path / "resumed-60.pt", weights_only=False))
+    assert a.keys() == b.keys() and len(a) > 4  # weights and optimiser state
+    for name in a:
+        assert torch.equal(a[name], b[name]), name
