@@ -46,10 +46,10 @@ def build(algo: str, args: argparse.Namespace) -> Any:
             reward_scaler=ReturnBasedRewardScaler(multiplier=1000.0),
             actor_optim_factory=d3rlpy.optimizers.AdamFactory(
                 lr_scheduler_factory=CosineAnnealingLRFactory(T_max=args.steps)),
-        ).create(device="cpu:0")
+        ).create(device=args.device)
     if algo == "bc":
         return d3rlpy.algos.BCConfig(batch_size=100, learning_rate=1e-3,
-                                     observation_scaler=obs).create(device="cpu:0")
+                                     observation_scaler=obs).create(device=args.device)
     if algo == "dt":
         return d3rlpy.algos.DecisionTransformerConfig(
             batch_size=64, learning_rate=1e-4, context_size=args.context_len,
@@ -58,7 +58,7 @@ def build(algo: str, args: argparse.Namespace) -> Any:
             optim_factory=AdamWFactory(weight_decay=1e-4, clip_grad_norm=0.25),
             observation_scaler=obs, reward_scaler=MultiplyRewardScaler(0.001),
             position_encoding_type=d3rlpy.PositionEncodingType.GLOBAL,
-        ).create(device="cpu:0")
+        ).create(device=args.device)
     raise SystemExit(f"unknown algorithm {algo!r}")
 
 
@@ -183,6 +183,7 @@ def main() -> None:
     parser.add_argument("--checkpoint-every", type=int, default=0,
                         help="steps between saves (0: once, at the end)")
     parser.add_argument("--eval-seed", type=int, default=1000)
+    parser.add_argument("--device", default="cpu:0", help="d3rlpy's device: cpu:0 or cuda:0")
     parser.add_argument("--context-len", type=int, default=20)
     parser.add_argument("--n-layer", type=int, default=3)
     parser.add_argument("--embed-dim", type=int, default=128)

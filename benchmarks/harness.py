@@ -146,6 +146,8 @@ class RunSpec:
     figures: str = ""
     checkpoint_every: int = 0
     track_best: bool = False
+    device: str = "cpu"
+    """Where the run trains: "cpu" or "cuda" (rows older than the field ran on the CPU)."""
     machine: str = ""
     date: str = ""
     command: str = ""
@@ -215,7 +217,8 @@ def invocation() -> str:
     return "python benchmarks/harness.py " + shlex.join(sys.argv[1:])
 
 
-def machine() -> str:
+def machine(device: str = "cpu") -> str:
+    """The CPU's model name and core count, and the GPU's name when runs train on CUDA."""
     cpu = platform.processor() or platform.machine()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -224,7 +227,12 @@ def machine() -> str:
                 break
     except OSError:
         pass
-    return f"{cpu}, {os.cpu_count()} cores"
+    where = f"{cpu}, {os.cpu_count()} cores"
+    if device == "cuda":
+        import torch
+
+        where += f"; {torch.cuda.get_device_name(0)}"
+    return where
 
 
 def oppo_config(spec: RunSpec) -> dict[str, Any]:
@@ -426,7 +434,7 @@ def train_resumably(spec: RunSpec, data: Any, prefs: Any, config: Any,
     if progress_file.exists():
         progress = json.loads(progress_file.read_text())
     if final.exists():  # trained, but its rows were never written
-        model = OPPO.load(final, device="cpu")
+        model = OPPO.load(final, device=spec.device)
         if model.config != config:
             raise SystemExit(f"{final} was trained with another config; delete it (and "
                              f"{progress_file.name}) to start this run again")
@@ -445,7 +453,8 @@ def train_resumably(spec: RunSpec, data: Any, prefs: Any, config: Any,
                                     "normalized": normalized_score(score, data.ref_scores)}
         write_atomically(progress_file, json.dumps(progress))
 
-    model = train(data, prefs, config, spec.steps, final, seed=spec.seed, device="cpu",
+    model = train(data, prefs, config, spec.steps, final, seed=spec.seed,
+                  device=spec.device,
                   checkpoint_every=spec.checkpoint_every or 0, after_chunk=record)
     return model, progress
 
@@ -473,7 +482,8 @@ def job_d3rlpy(spec: RunSpec) -> list[dict[str, Any]]:
            "--seed", str(spec.seed), "--steps", str(spec.steps),
            "--episodes", "0" if here else str(EVAL_EPISODES), "--eval-seed", str(EVAL_SEED),
            "--context-len", str(cfg.get("context_len", 20)),
-           "--n-layer", str(cfg.get("n_layer", 3)), "--embed-dim", str(cfg.get("embed_dim", 128))]
+           "--n-layer", str(cfg.get("n_layer", 3)), "--embed-dim", str(cfg.get("embed_dim", 128)),
+           "--device", "cuda:0" if spec.device == "cuda" else "cpu:0"]
     stem = RUNS / slug(spec.dataset) / f"{spec.method}-{spec.run_tag()}"
     policy_file = stem.with_name(stem.name + ".pt")
     if spec.checkpoint_every:  # a rerun resumes from the last save, bit-exact
@@ -518,17 +528,34 @@ def relabelled(spec: RunSpec, dataset_id: str) -> tuple[str, dict[str, Any]]:
 
 def run_job(spec: RunSpec) -> list[dict[str, Any]]:
     _threads(spec.threads)
+    spec = dataclasses.replace(spec, machine=machine(spec.device))  # the node it runs on
     if spec.method in ("oppo", "oppo-a"):
         return job_oppo(spec)
     return job_d3rlpy(spec)
 
 
 # --------------------------------------------------------------------------------- driver
+def check_device(args: argparse.Namespace) -> None:
+    """One line, before any run starts, where ``--device`` and ``--gpus-per-run`` disagree
+    with each other or with this machine."""
+    if args.gpus_per_run and args.device != "cuda":
+        raise SystemExit("--gpus-per-run reserves GPUs that runs on the CPU would not use; "
+                         "add --device cuda")
+    if args.device == "cuda" and not args.address:
+        import torch
+
+        if not torch.cuda.is_available():
+            raise SystemExit("--device cuda: this machine has no CUDA GPU that torch can use; "
+                             "use --device cpu, or a Ray cluster with GPUs (--address, "
+                             "--gpus-per-run)")
+
+
 def command_run(args: argparse.Namespace) -> None:
     methods = args.methods.split(",")
     for method in methods:
         if method not in METHODS:
             raise SystemExit(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+    check_device(args)
     rows = load_results(args.results)
     done = {RunSpec.of(r).key for r in rows if r["method"] in METHODS}
     facts = {d: data_stamp(d) for d in args.datasets.split(",")}
@@ -548,7 +575,8 @@ def command_run(args: argparse.Namespace) -> None:
         spec = RunSpec(method, dataset, seed, args.steps, labels, variant, args.preset,
                        args.segment_len, args.horizon, stamps[dataset], args.threads,
                        str(figures_for(args.results)), args.checkpoint_every,
-                       args.track_best, machine(), datetime.date.today().isoformat(),
+                       args.track_best, args.device, machine(),
+                       datetime.date.today().isoformat(),
                        invocation())
         if spec.key in done:
             print(f"skip {method} {dataset} seed {seed} (in {args.results})", flush=True)
@@ -594,6 +622,10 @@ def command_run(args: argparse.Namespace) -> None:
                 "cluster with --address)")
     if scheduler == "ray":
         from ray_grid import run_on_ray  # benchmarks/ray_grid.py
+
+        if args.device == "cuda" and not args.gpus_per_run:
+            raise SystemExit("--device cuda on Ray: give each run a share of a GPU with "
+                             "--gpus-per-run (0.25 puts four runs on one GPU)")
 
         run_on_ray(specs, args.address, args.gpus_per_run, job_command, launch, RunError, begin,
                    finish, fail, say)
@@ -735,7 +767,10 @@ def main() -> None:
     run.add_argument("--address", default=os.environ.get("RAY_ADDRESS"),
                      help="a running Ray cluster to join (default: $RAY_ADDRESS, else start "
                      "Ray here with this machine's cores)")
-    run.add_argument("--gpus-per-run", type=float, default=0.0, help="GPUs a run asks Ray for")
+    run.add_argument("--gpus-per-run", type=float, default=0.0,
+                     help="GPUs a run asks Ray for (with --device cuda)")
+    run.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
+                     help="where every run trains (OPPO and the d3rlpy baselines)")
     run.add_argument("--threads", type=int, default=1, help="torch threads per run")
     run.add_argument("--checkpoint-every", type=int, default=1000,
                      help="every run saves a checkpoint this often (steps); a rerun "

@@ -184,6 +184,48 @@ def test_unknown_method_is_refused(bad, tmp_path, monkeypatch):
         harness.main()
 
 
+@pytest.mark.parametrize("flags, message", [
+    (["--gpus-per-run", "0.5"], "--gpus-per-run reserves GPUs that runs on the CPU would not "
+                                "use; add --device cuda"),
+    (["--device", "cuda"], "--device cuda: this machine has no CUDA GPU that torch can use"),
+])
+def test_a_device_the_runs_cannot_use_is_one_line_before_any_run(flags, message, tmp_path,
+                                                                  monkeypatch):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    monkeypatch.setattr(harness, "launch", lambda argv, env: pytest.fail("a run started"))
+    monkeypatch.setattr(sys, "argv", ["harness.py", "run", "--scheduler", "local", *flags,
+                                      "--results", str(tmp_path / "r.jsonl")])
+    with pytest.raises(SystemExit, match=message.replace("(", r"\(")):
+        harness.main()
+    assert not (tmp_path / "r.jsonl").exists()
+
+
+def test_runs_train_on_the_device_asked_for_and_rows_name_it(tmp_path, monkeypatch):
+    """--device reaches the job and OPPO's training; each row names the node the run ran
+    on, measured by the job (a Ray worker's node, not the driver's)."""
+    import dataclasses
+
+    import oppo_sb.training
+
+    spec = harness.RunSpec.of({**_row("bc", 0, 0.0), "device": "cuda", "machine": "driver"})
+    assert harness.RunSpec.of(_row("bc", 0, 0.0)).device == "cpu"  # rows before the field
+    seen = {}
+    monkeypatch.setattr(harness, "machine", lambda device="cpu": f"node ({device})")
+    monkeypatch.setattr(harness, "job_d3rlpy",
+                        lambda s: [{"machine": s.machine, "device": s.device}])
+    monkeypatch.setattr(harness, "job_oppo", lambda s: seen.setdefault("oppo", s) and [])
+    assert harness.run_job(spec) == [{"machine": "node (cuda)", "device": "cuda"}]
+    harness.run_job(dataclasses.replace(spec, method="oppo"))
+    assert seen["oppo"].device == "cuda" and seen["oppo"].machine == "node (cuda)"
+    monkeypatch.setattr(harness, "RUNS", tmp_path / "runs")
+    monkeypatch.setattr(oppo_sb.training, "train",
+                        lambda *args, **kwargs: seen.setdefault("train", kwargs["device"]))
+    harness.train_resumably(seen["oppo"], None, None, None)
+    assert seen["train"] == "cuda"
+
+
 def test_dt_on_a_manipulation_dataset_is_refused_before_the_grid_starts(tmp_path, monkeypatch,
                                                                           capsys):
     monkeypatch.setattr(harness, "data_stamp", lambda dataset: (
