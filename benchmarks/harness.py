@@ -33,7 +33,9 @@ percentile (``zspace``);
 every OPPO row carries ``context_use``, the policy's action error with each window's own
 embedding, another window's and z*, and every OPPO run adds rows for its policy deployed
 with z* rescaled to the dataset embeddings' norm and with the embedding nearest to z*
-(``oppo@z*-rescaled``, ``oppo@z-nearest``). d3rlpy (IQL, DT, BC) runs in its own environment
+(``oppo@z*-rescaled``, ``oppo@z-nearest``). OPPO, OPPO-a and IQL+r_psi runs add a ``prefs``
+row: how their learned preferences (distance to z*, or the reward model's return) order 1000
+fresh scripted pairs no run trains on. d3rlpy (IQL, DT, BC) runs in its own environment
 (.venv-d3rlpy, see benchmarks/minari_consumers.sh) through benchmarks/d3rlpy_baselines.py.
 """
 
@@ -70,6 +72,9 @@ ROBOT_EVAL_EPISODES = 50
 rate needs more than 10 (the MuJoCo tasks' D4RL convention)."""
 EVAL_SEED = 1000
 REWARD_MODEL_STEPS = 2000
+TEST_PAIRS, TEST_LABEL_SEED = 1000, 10_000
+"""Fresh scripted pairs that no run trains on (one set per dataset, segment length and
+teacher horizon), on which OPPO's z* and IQL+r_psi's reward model are both scored."""
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     # Same shape as the paper's model at a quarter of its width and two thirds of its depth:
@@ -279,6 +284,14 @@ def preferences_for(spec: RunSpec, data: Any) -> Any:
     return prefs
 
 
+def _row(spec: RunSpec, method: str, wall: float, **fields: Any) -> dict[str, Any]:
+    return {**{k: getattr(spec, k) for k in ("dataset", "seed", "steps", "labels", "variant",
+                                             "preset", "segment_len", "data")},
+            "horizon": spec.teacher_horizon, "method": method, **fields,
+            "wall_s": round(wall, 1), "machine": spec.machine, "date": spec.date,
+            "command": spec.command}
+
+
 def _score_row(spec: RunSpec, method: str, returns: list[float], wall: float,
                refs: tuple[float, float] | None, **extra: Any) -> dict[str, Any]:
     import numpy as np
@@ -286,15 +299,38 @@ def _score_row(spec: RunSpec, method: str, returns: list[float], wall: float,
     from oppo_sb.minari_io import normalized_score, normalized_std
 
     mean, std = float(np.mean(returns)), float(np.std(returns))
-    norm = normalized_score(mean, refs)
-    return {**{k: getattr(spec, k) for k in ("dataset", "seed", "steps", "labels", "variant",
-                                             "preset", "segment_len", "data")},
-            "horizon": spec.teacher_horizon,
-            "method": method, "score": mean, "score_std": std, "normalized": norm,
-            "normalized_std": normalized_std(std, refs),
-            "returns": [float(r) for r in returns], "wall_s": round(wall, 1),
-            "machine": spec.machine, "date": spec.date, "command": spec.command,
-            **extra}
+    return {**_row(spec, method, wall, score=mean, score_std=std,
+                   normalized=normalized_score(mean, refs),
+                   normalized_std=normalized_std(std, refs),
+                   returns=[float(r) for r in returns]), **extra}
+
+
+def test_preferences(spec: RunSpec, data: Any) -> Any:
+    """The dataset's fresh pairs (:data:`TEST_PAIRS`), made once and shared by every run."""
+    from oppo_sb import PreferenceSet, scripted_preferences
+
+    tag = dataclasses.replace(spec, labels=TEST_PAIRS, seed=TEST_LABEL_SEED).label_tag()
+    path = RUNS / "prefs" / f"{slug(spec.dataset)}-test-{tag}.zip"
+    if path.exists():
+        return PreferenceSet.load(path)
+    prefs = scripted_preferences(data, TEST_PAIRS, spec.segment_len, seed=TEST_LABEL_SEED,
+                                 horizon=spec.teacher_horizon)
+    prefs.save(path)
+    return prefs
+
+
+def prefs_row(spec: RunSpec, model: Any, data: Any, wall: float) -> dict[str, Any]:
+    """How the run's learned preferences order the fresh pairs: OPPO's by distance to z*
+    (with z*'s norm against the embeddings'), IQL+r_psi's by its reward model's return
+    (``model`` is then that reward model)."""
+    from oppo_sb.analysis import preference_ordering
+
+    test = test_preferences(spec, data)
+    if spec.method == "iql+rpsi":
+        fields = {"accuracy": model.accuracy(data, test), "pairs": len(test)}
+    else:
+        fields = dataclasses.asdict(preference_ordering(model, data, test))
+    return _row(spec, "prefs", wall, of=spec.method, **fields)
 
 
 def final_evaluation(policy: Any, env_id: str) -> tuple[Any, Any]:
@@ -349,7 +385,8 @@ def job_oppo(spec: RunSpec) -> list[dict[str, Any]]:
         extra["best_eval"] = progress["best"]
     if successes is not None:
         extra["success_rate"] = float(successes.mean())
-    rows = [_score_row(spec, spec.method, returns.tolist(), wall, data.ref_scores, **extra)]
+    rows = [_score_row(spec, spec.method, returns.tolist(), wall, data.ref_scores, **extra),
+            prefs_row(spec, model, data, wall)]
     rows += deployment_rows(spec, model, data, wall)
     if spec.method == "oppo":
         rows += extreme_rows(spec, model, data, wall)
@@ -474,6 +511,7 @@ def job_d3rlpy(spec: RunSpec) -> list[dict[str, Any]]:
         raise SystemExit(f"{spec.method} on {spec.dataset}: {reason}")
     extra: dict[str, Any] = {}
     started = time.perf_counter()
+    source_id = dataset_id
     if spec.method == "iql+rpsi":
         dataset_id, extra = relabelled(spec, dataset_id)
     algo = spec.method.split("+")[0]
@@ -505,9 +543,26 @@ def job_d3rlpy(spec: RunSpec) -> list[dict[str, Any]]:
         returns = scores.tolist()
         if successes is not None:
             extra["success_rate"] = float(successes.mean())
-    return [_score_row(spec, spec.method, returns, time.perf_counter() - started,
-                       minari_ref_scores(source), train_wall_s=out["train_wall_s"],
-                       d3rlpy=out["d3rlpy"], target_return=out["target_return"], **extra)]
+    wall = time.perf_counter() - started
+    rows = [_score_row(spec, spec.method, returns, wall, minari_ref_scores(source),
+                       train_wall_s=out["train_wall_s"], d3rlpy=out["d3rlpy"],
+                       target_return=out["target_return"], **extra)]
+    if spec.method == "iql+rpsi":
+        rows.append(reward_prefs_row(spec, source_id, wall))
+    return rows
+
+
+def reward_model_file(spec: RunSpec) -> Path:
+    """Where IQL+r_psi keeps the reward model fitted to its labels."""
+    return RUNS / slug(spec.dataset) / f"reward-{spec.label_tag()}.zip"
+
+
+def reward_prefs_row(spec: RunSpec, dataset_id: str, wall: float) -> dict[str, Any]:
+    from oppo_sb.minari_io import as_trajectory_dataset
+    from oppo_sb.reward import RewardModel
+
+    model = RewardModel.load(reward_model_file(spec), device="cpu")
+    return prefs_row(spec, model, as_trajectory_dataset(f"minari:{dataset_id}"), wall)
 
 
 def relabelled(spec: RunSpec, dataset_id: str) -> tuple[str, dict[str, Any]]:
@@ -516,7 +571,7 @@ def relabelled(spec: RunSpec, dataset_id: str) -> tuple[str, dict[str, Any]]:
     from oppo_sb.reward import RewardModel, relabel_with_preferences, relabelled_id
 
     target = relabelled_id(dataset_id, f"rpsi-{spec.label_tag()}")
-    model_file = RUNS / slug(spec.dataset) / f"reward-{spec.label_tag()}.zip"
+    model_file = reward_model_file(spec)
     if target in local_ids() and model_file.exists():
         return target, {"reward_model": RewardModel.load(model_file, device="cpu").metrics}
     prefs = preferences_for(spec, as_trajectory_dataset(f"minari:{dataset_id}"))
@@ -535,6 +590,15 @@ def run_job(spec: RunSpec) -> list[dict[str, Any]]:
 
 
 # --------------------------------------------------------------------------------- driver
+def describe(row: dict[str, Any]) -> str:
+    """A result row in a few words, as the driver prints it."""
+    if row["method"] == "prefs":
+        return f"{row['of']} orders {row['accuracy']:.0%} of {row['pairs']} fresh pairs"
+    return (f"{row['method']} " + (f"{row['normalized']:.1f}" if row.get("normalized") is not None
+                                   else f"return {row['score']:.1f}")
+            + (f" success {row['success_rate']:.0%}" if "success_rate" in row else ""))
+
+
 def check_device(args: argparse.Namespace) -> None:
     """One line, before any run starts, where ``--device`` and ``--gpus-per-run`` disagree
     with each other or with this machine."""
@@ -599,11 +663,7 @@ def command_run(args: argparse.Namespace) -> None:
 
     def finish(spec: RunSpec, rows: list[dict[str, Any]]) -> None:
         append_results(rows, args.results)  # by the driver only, once per finished run
-        scores = ", ".join(
-            f"{r['method']} " + (f"{r['normalized']:.1f}" if r.get("normalized") is not None
-                                 else f"return {r['score']:.1f}")
-            + (f" success {r['success_rate']:.0%}" if "success_rate" in r else "")
-            for r in rows if r["method"] != "zspace")
+        scores = ", ".join(describe(r) for r in rows if r["method"] != "zspace")
         label = spec_label(spec)
         say(f"done {label} in {time.perf_counter() - started.get(label, time.perf_counter()):.0f}"
             f"s: {scores}")
@@ -701,14 +761,14 @@ def command_deploy(args: argparse.Namespace) -> None:
     import torch
 
     from oppo_sb import OPPO
-    from oppo_sb.minari_io import as_trajectory_dataset
+    from oppo_sb.minari_io import as_trajectory_dataset, resolve_dataset_id
 
     torch.set_num_threads(args.threads)
     rows = load_results(args.results)
 
     present: dict[tuple[Any, ...], set[str]] = {}  # run key -> its rows' methods
     for r in rows:
-        key = RunSpec.of({**r, "method": r["method"].split("@")[0]}).key
+        key = RunSpec.of({**r, "method": r.get("of", r["method"].split("@")[0])}).key
         present.setdefault(key, set()).add(r["method"])
 
     def missing(run: RunSpec) -> tuple[bool, tuple[str, ...]]:
@@ -736,8 +796,28 @@ def command_deploy(args: argparse.Namespace) -> None:
             added += extreme_rows(made, model, data[run.dataset], walls[run.key], extremes)
         append_results(added, args.results)
         print(f"{run.method} {run.dataset} seed {run.seed} {run.variant}: " + ", ".join(
-            f"{r['method']} {r['normalized']:.1f}" for r in added), flush=True)
+            describe(r) for r in added), flush=True)
     print(f"{len(todo)} runs deployed", flush=True)
+
+    scored = [RunSpec.of(r) for r in rows if r["method"] in ("oppo", "oppo-a", "iql+rpsi")]
+    unscored = [run for run in scored if "prefs" not in present.get(run.key, set())
+                and (run.final_model_file if run.method != "iql+rpsi"
+                     else reward_model_file(run)).exists()]
+    for run in unscored:
+        made = dataclasses.replace(run, command=invocation(),
+                                   date=datetime.date.today().isoformat())
+        if run.method == "iql+rpsi":
+            row = reward_prefs_row(made, resolve_dataset_id(f"minari:{run.dataset}"),
+                                   walls[run.key])
+        else:
+            if run.dataset not in data:
+                data[run.dataset] = as_trajectory_dataset(f"minari:{run.dataset}")
+            model = OPPO.load(run.final_model_file, device="cpu")
+            row = prefs_row(made, model, data[run.dataset], walls[run.key])
+        append_results([row], args.results)
+        print(f"{run.method} {run.dataset} seed {run.seed} {run.variant}: {describe(row)}",
+              flush=True)
+    print(f"{len(unscored)} runs scored on fresh pairs", flush=True)
 
 
 def command_job(args: argparse.Namespace) -> None:

@@ -195,6 +195,29 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str,
               "Runs with `--track-best` evaluate every checkpoint; the best of those noisy "
               "evaluations is optimistic (the public code reports it), the final policy is "
               "what the other tables show.")
+    ordered = [r for r in rows if r["method"] == "prefs"]
+    if ordered:
+        keys = sorted({(r["dataset"], r["of"], r["labels"], r["variant"]) for r in ordered},
+                      key=lambda k: (k[0], COMPARISON.index(k[1]) if k[1] in COMPARISON else 9,
+                                     k[1], k[2], k[3]))
+        body = []
+        for d, m, n, v in keys:
+            group = select(ordered, dataset=d, of=m, labels=n, variant=v)
+            accuracy = [100 * r["accuracy"] for r in group]
+            norms = [r["z_star_norm"] / r["z_norm"] for r in group if "z_star_norm" in r]
+            body.append([d, NAMES.get(m, m), str(n), v or "-",
+                         f"{np.mean(accuracy):.1f}" + (f" +- {np.std(accuracy):.1f}"
+                                                       if len(accuracy) > 1 else ""),
+                         f"{np.mean(norms):.2f}" if norms else "-", str(len(group))])
+        pairs = sorted({r["pairs"] for r in ordered})
+        block("(i) Do the learned preferences order pairs no run trained on?",
+              ["dataset", "method", "labels", "variant", "accuracy (%)", "|z*| / mean |z|",
+               "seeds"], body, ordered,
+              f"Share of {'/'.join(map(str, pairs))} fresh scripted pairs (the same pairs for "
+              "every run on a dataset, drawn with a seed no run trains on) whose preferred "
+              "segment OPPO places nearer to z*, or IQL+r_psi's reward model gives the higher "
+              "return. |z*| / mean |z|: z*'s norm over the mean norm of those segments' "
+              "embeddings (1 would put z* among them).")
     spaces = [r for r in rows if r["method"] == "zspace"]
     if spaces:
         out.extend(["### z-space: where z* sits among 1000 dataset windows (seed 0)", "",
@@ -306,8 +329,8 @@ def summary_section(rows: list[dict[str, Any]]) -> list[str]:
 def reproduce(rows: Sequence[dict[str, Any]], results: str = "") -> str:
     """One harness command that reruns (or completes) every run behind ``rows`` (into the
     results file ``results`` unless it is the main one)."""
-    methods = sorted({r["method"].split("@")[0] for r in rows if r["method"] != "zspace"}
-                     | ({"oppo"} if any(r["method"] == "zspace" for r in rows) else set()))
+    methods = sorted({"oppo" if r["method"] == "zspace" else r.get("of") or
+                      r["method"].split("@")[0] for r in rows})
     parts = ["python benchmarks/harness.py run",
              "--datasets " + ",".join(sorted({r["dataset"] for r in rows})),
              "--methods " + ",".join(methods),

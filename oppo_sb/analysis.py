@@ -107,6 +107,47 @@ def context_use(model: Any, data: TrajectoryDataset, windows: int = 1000, seed: 
                       float(actions.var(0, unbiased=False).mean()))
 
 
+@dataclass
+class PreferenceOrdering:
+    """How the preferences OPPO learned order labelled pairs: by distance to z*."""
+
+    accuracy: float
+    """Share of the decided pairs (y != 0.5) whose preferred segment's embedding is nearer
+    to z* than the rejected one's (NaN when every pair ties)."""
+    pairs: int
+    z_star_norm: float
+    z_norm: float
+    """Mean norm of the pairs' segment embeddings: z* far beyond it lies where the policy
+    saw no context."""
+
+
+def preference_ordering(model: Any, data: TrajectoryDataset, prefs: Any,
+                        chunk: int = 512) -> PreferenceOrdering:
+    """Score z* as a preference model on ``prefs`` (held-out labels: pairs it never trained
+    on), the counterpart of a reward model's accuracy on the same pairs."""
+    import torch
+
+    from oppo_sb.oppo import _preference_accuracy
+    from oppo_sb.preferences import as_preference_set
+
+    prefs = as_preference_set(prefs)
+    prefs.validate(data)
+    if len(prefs) == 0:
+        raise OPPOError("the preference set is empty: nothing to order")
+    z_star = model.z_star.detach()
+    hits = decided = 0.0
+    norms = []
+    for rows in np.array_split(np.arange(len(prefs)), max(1, len(prefs) // chunk)):
+        z_pos, z_neg, weight = model._embedded_pairs(data, prefs, rows)
+        count = float((weight > 0).sum())
+        if count:
+            hits += float(_preference_accuracy(z_star, z_pos, z_neg, weight)) * count
+            decided += count
+        norms.append(torch.cat([z_pos, z_neg]).norm(dim=-1).cpu().numpy())
+    return PreferenceOrdering(hits / decided if decided else float("nan"), len(prefs),
+                              float(z_star.norm()), float(np.concatenate(norms).mean()))
+
+
 def plot_z_space(space: ZSpace, path: str | os.PathLike[str], title: str | None = None) -> None:
     """Save a PCA picture of the embeddings, coloured by return, with z* as a star (PNG)."""
     try:

@@ -421,14 +421,18 @@ class OPPO:
         seg_i, seg_j = prefs.segments(data, rows)
         return self._to_torch(seg_i), self._to_torch(seg_j)
 
+    def _embedded_pairs(self, data: TrajectoryDataset, prefs: PreferenceSet, rows: np.ndarray
+                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(z+, z-, weight) of the labelled pairs ``rows``, encoded with dropout off."""
+        seg_i, seg_j = self._pair_segments(data, prefs, rows)
+        y = torch.as_tensor(prefs["y"][rows], dtype=torch.float32, device=self.device)
+        return order_pairs(self._encode_batch(seg_i), self._encode_batch(seg_j), y)
+
     def _record_progress(self, val_prefs: PreferenceSet | None, data: TrajectoryDataset,
                          steps_per_second: float) -> None:
         if val_prefs is not None:
             rows = np.arange(min(len(val_prefs), HELD_OUT_EVAL_PAIRS))
-            seg_i, seg_j = self._pair_segments(data, val_prefs, rows)
-            y = torch.as_tensor(val_prefs["y"][rows], dtype=torch.float32, device=self.device)
-            z_i, z_j = self._encode_batch(seg_i), self._encode_batch(seg_j)
-            z_pos, z_neg, weight = order_pairs(z_i, z_j, y)
+            z_pos, z_neg, weight = self._embedded_pairs(data, val_prefs, rows)
             self.logger.record("eval/pref_accuracy_heldout", float(
                 _preference_accuracy(self.z_star.detach(), z_pos, z_neg, weight)))
         self.logger.record("train/precision", self.precision, exclude="tensorboard")

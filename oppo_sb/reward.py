@@ -115,10 +115,7 @@ class RewardModel:
             raise OPPOError("steps and batch_size must be >= 1")
         data = as_trajectory_dataset(dataset)
         prefs = as_preference_set(preferences)
-        if (data.obs_dim, data.act_dim) != (self.observation_dim, self.action_dim):
-            raise OPPOError(f"the dataset has {data.obs_dim}-d observations and {data.act_dim}-d "
-                            f"actions, the reward model {self.observation_dim} and "
-                            f"{self.action_dim}; build it with RewardModel.for_dataset")
+        self._check_shapes(data)
         prefs.validate(data)
         train, val = prefs.train_val_split(val_fraction, self.seed)
         self.state_mean, self.state_std = data.state_stats()
@@ -141,6 +138,24 @@ class RewardModel:
                 metrics["val_accuracy"] = self._accuracy(data, val)
         self.metrics = metrics
         return metrics
+
+    def accuracy(self, dataset: Any, preferences: Any) -> float:
+        """Share of the decided pairs (y != 0.5) of ``preferences`` whose preferred segment
+        has the higher learned return (held-out labels: the counterpart of
+        ``oppo_sb.analysis.preference_ordering`` for OPPO's z*)."""
+        data = as_trajectory_dataset(dataset)
+        prefs = as_preference_set(preferences)
+        self._check_shapes(data)
+        prefs.validate(data)
+        self.net.eval()
+        with torch.no_grad():
+            return self._accuracy(data, prefs)
+
+    def _check_shapes(self, data: TrajectoryDataset) -> None:
+        if (data.obs_dim, data.act_dim) != (self.observation_dim, self.action_dim):
+            raise OPPOError(f"the dataset has {data.obs_dim}-d observations and {data.act_dim}-d "
+                            f"actions, the reward model {self.observation_dim} and "
+                            f"{self.action_dim}; build it with RewardModel.for_dataset")
 
     def _accuracy(self, data: TrajectoryDataset, prefs: PreferenceSet) -> float:
         rows = np.arange(len(prefs))

@@ -57,3 +57,24 @@ def test_whole_episodes_are_encoded_in_one_pass(trained, dataset):
     assert z_long.shape == (1, trained.config.z_dim) and not np.allclose(z_long, z_head)
     with pytest.raises(OPPOError, match="episode position 7"):
         trained.encode_episodes(data, [7])
+
+
+def test_z_star_orders_pairs_by_distance_and_flipped_labels_flip_it(trained, dataset):
+    from oppo_sb import PreferenceSet, scripted_preferences
+    from oppo_sb.analysis import preference_ordering
+
+    fresh = scripted_preferences(dataset, num_queries=120, segment_len=5, seed=11)
+    got = preference_ordering(trained, dataset, fresh, chunk=50)  # three chunks
+    z_i, z_j = (trained.encode(side) for side in fresh.segments(dataset, np.arange(len(fresh))))
+    z_star = trained.z_star.detach().numpy()
+    d_i, d_j = (np.linalg.norm(z - z_star, axis=1) for z in (z_i, z_j))
+    y = np.asarray(fresh["y"])
+    decided = y != 0.5
+    expected = np.mean(np.where(y > 0.5, d_j < d_i, d_i < d_j)[decided])
+    assert got.accuracy == pytest.approx(expected, abs=1e-6) and got.pairs == 120
+    assert got.z_star_norm == pytest.approx(np.linalg.norm(z_star), rel=1e-5)
+    assert got.z_norm == pytest.approx(np.linalg.norm(np.vstack([z_i, z_j]), axis=1).mean(),
+                                       rel=1e-4)
+    flipped = PreferenceSet({**fresh.pairs, "y": 1.0 - y}, fresh.metadata)
+    assert preference_ordering(trained, dataset, flipped).accuracy == pytest.approx(
+        1.0 - got.accuracy, abs=1e-6)

@@ -51,6 +51,7 @@ def test_learning_is_what_ranks_fresh_pairs(fitted):
     trained, before = _pair_accuracy(model, data, fresh), _pair_accuracy(untrained, data, fresh)
     assert trained > 0.9  # seeds 0-2 measured 0.97-0.98
     assert trained > before + 0.15  # the same initial weights: 0.69 (seed 0)
+    assert model.accuracy(data, fresh) == pytest.approx(trained, abs=1e-6)  # the public score
 
 
 def test_save_load_round_trip(fitted, tmp_path):

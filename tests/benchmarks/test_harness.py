@@ -280,6 +280,37 @@ def test_context_use_gets_a_table(tmp_path):
         in out.read_text()
 
 
+def test_preference_orderings_get_a_table_and_rerun_as_their_runs(tmp_path):
+    rows = [{**_row("prefs", s, None), "of": "oppo", "accuracy": a, "pairs": 1000,
+             "z_star_norm": 4.0 + s, "z_norm": 1.0} for s, a in ((0, 0.75), (1, 0.85))]
+    rows.append({**_row("prefs", 0, None), "of": "iql+rpsi", "accuracy": 0.98, "pairs": 1000})
+    out = tmp_path / "RESULTS.md"
+    tables.write_tables(rows, out)
+    text = out.read_text()
+    assert "| hopper-medium | OPPO | 1000 | - | 80.0 +- 5.0 | 4.50 | 2 |" in text
+    assert "| hopper-medium | IQL+r_psi | 1000 | - | 98.0 | - | 1 |" in text
+    assert tables.reproduce(rows).startswith(
+        "python benchmarks/harness.py run --datasets hopper-medium --methods iql+rpsi,oppo ")
+
+
+def test_every_run_on_a_dataset_is_scored_on_the_same_fresh_pairs(tmp_path, monkeypatch,
+                                                                   trained, dataset):
+    from oppo_sb import PreferenceSet
+
+    monkeypatch.setattr(harness, "RUNS", tmp_path / "runs")
+    spec = harness.RunSpec.of({**_row("oppo", 0, 0.0), "segment_len": 5})
+    first = harness.prefs_row(spec, trained, dataset, 1.0)
+    files = list((tmp_path / "runs" / "prefs").iterdir())
+    assert [f.name for f in files] == ["hopper-medium-test-l1000-s10000-k5.zip"]
+    test = PreferenceSet.load(files[0])
+    assert len(test) == harness.TEST_PAIRS and first["pairs"] == len(test)
+    other = harness.prefs_row(harness.RunSpec.of({**_row("oppo", 2, 0.0), "segment_len": 5}),
+                              trained, dataset, 1.0)
+    assert other["accuracy"] == first["accuracy"]  # the same model on the same pairs
+    assert (first["method"], first["of"], first["seed"], other["seed"]) == ("prefs", "oppo", 0, 2)
+    assert "normalized" not in first and harness.describe(first).startswith("oppo orders ")
+
+
 def test_deploy_adds_the_deployment_rows_of_saved_runs(tmp_path, monkeypatch, trained,
                                                        dataset):
     import argparse
@@ -299,22 +330,25 @@ def test_deploy_adds_the_deployment_rows_of_saved_runs(tmp_path, monkeypatch, tr
     rows = harness.load_results(results)
     assert [r["method"] for r in rows] == [
         "oppo", "bc", "oppo", "oppo@z*-rescaled", "oppo@z-nearest", "oppo@z_high",
-        "oppo@z_low", "oppo@z_high_traj", "oppo@z_low_traj"]
-    assert all(r["seed"] == 0 and len(r["returns"]) == 10 for r in rows[3:])
+        "oppo@z_low", "oppo@z_high_traj", "oppo@z_low_traj", "prefs"]
+    assert all(r["seed"] == 0 and len(r["returns"]) == 10 for r in rows[3:9])
     assert all(r["command"].startswith("python benchmarks/harness.py") for r in rows[3:])
     assert rows[3]["date"] != "today" and rows[3]["machine"] == "test cpu"
+    assert rows[9]["of"] == "oppo" and rows[9]["pairs"] == harness.TEST_PAIRS
+    assert 0.0 <= rows[9]["accuracy"] <= 1.0 and rows[9]["z_star_norm"] > 0
     harness.command_deploy(argparse.Namespace(threads=1, results=results))  # nothing to do
-    assert len(harness.load_results(results)) == 9
+    assert len(harness.load_results(results)) == 10
     # a run that has the segment rows already gets only the trajectory rows
     segment_only = [r for r in rows if not r["method"].endswith("_traj")]
     results.write_text("".join(json.dumps(r) + "\n" for r in segment_only))
     harness.command_deploy(argparse.Namespace(threads=1, results=results))
-    assert [r["method"] for r in harness.load_results(results)][7:] == [
+    assert [r["method"] for r in harness.load_results(results)][8:] == [
         "oppo@z_high_traj", "oppo@z_low_traj"]
     rows = harness.load_results(results)
     out = tmp_path / "RESULTS.md"
     tables.write_tables(rows, out)
     assert "(g) Where to deploy" in out.read_text()
+    assert "(i) Do the learned preferences order pairs" in out.read_text()
     tables.write_tables([*rows[:3], {**rows[0], "method": "oppo@z_high"}], out)
     assert "(g) Where to deploy" not in out.read_text()  # z_high / z_low are table (b)
 
