@@ -211,12 +211,12 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str,
                          f"{np.mean(norms):.2f}" if norms else "-", str(len(group))])
         pairs = sorted({r["pairs"] for r in ordered})
         block("(i) Do the learned preferences order pairs no run trained on?",
-              ["dataset", "method", "labels", "variant", "accuracy (%)", "|z*| / mean |z|",
-               "seeds"], body, ordered,
+              ["dataset", "method", "labels", "variant", "accuracy (%)",
+               "norm of z* / mean norm of z", "seeds"], body, ordered,
               f"Share of {'/'.join(map(str, pairs))} fresh scripted pairs (the same pairs for "
               "every run on a dataset, drawn with a seed no run trains on) whose preferred "
               "segment OPPO places nearer to z*, or IQL+r_psi's reward model gives the higher "
-              "return. |z*| / mean |z|: z*'s norm over the mean norm of those segments' "
+              "return. The norm ratio: z*'s norm over the mean norm of those segments' "
               "embeddings (1 would put z* among them).")
     spaces = [r for r in rows if r["method"] == "zspace"]
     if spaces:
