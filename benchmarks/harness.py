@@ -320,16 +320,18 @@ def test_preferences(spec: RunSpec, data: Any) -> Any:
 
 
 def prefs_row(spec: RunSpec, model: Any, data: Any, wall: float) -> dict[str, Any]:
-    """How the run's learned preferences order the fresh pairs: OPPO's by distance to z*
-    (with z*'s norm against the embeddings'), IQL+r_psi's by its reward model's return
-    (``model`` is then that reward model)."""
+    """How the run's learned preferences order the fresh pairs and the run's own labels:
+    OPPO's by distance to z* (with z*'s norm against the embeddings'), IQL+r_psi's by its
+    reward model's return (``model`` is then that reward model)."""
     from oppo_sb.analysis import preference_ordering
 
-    test = test_preferences(spec, data)
+    test, train = test_preferences(spec, data), preferences_for(spec, data)
     if spec.method == "iql+rpsi":
-        fields = {"accuracy": model.accuracy(data, test), "pairs": len(test)}
+        fields = {"accuracy": model.accuracy(data, test), "pairs": len(test),
+                  "train_accuracy": model.accuracy(data, train)}
     else:
-        fields = dataclasses.asdict(preference_ordering(model, data, test))
+        fields = {**dataclasses.asdict(preference_ordering(model, data, test)),
+                  "train_accuracy": preference_ordering(model, data, train).accuracy}
     return _row(spec, "prefs", wall, of=spec.method, **fields)
 
 
@@ -593,7 +595,9 @@ def run_job(spec: RunSpec) -> list[dict[str, Any]]:
 def describe(row: dict[str, Any]) -> str:
     """A result row in a few words, as the driver prints it."""
     if row["method"] == "prefs":
-        return f"{row['of']} orders {row['accuracy']:.0%} of {row['pairs']} fresh pairs"
+        own = (f" ({row['train_accuracy']:.0%} of its own labels)"
+               if "train_accuracy" in row else "")
+        return f"{row['of']} orders {row['accuracy']:.0%} of {row['pairs']} fresh pairs{own}"
     return (f"{row['method']} " + (f"{row['normalized']:.1f}" if row.get("normalized") is not None
                                    else f"return {row['score']:.1f}")
             + (f" success {row['success_rate']:.0%}" if "success_rate" in row else ""))

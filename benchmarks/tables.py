@@ -203,21 +203,27 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str,
         body = []
         for d, m, n, v in keys:
             group = select(ordered, dataset=d, of=m, labels=n, variant=v)
-            accuracy = [100 * r["accuracy"] for r in group]
+            def percent(field: str, group: list[dict[str, Any]] = group) -> str:
+                values = [100 * r[field] for r in group if field in r]
+                if not values:
+                    return "-"
+                return f"{np.mean(values):.1f}" + (f" +- {np.std(values):.1f}"
+                                                   if len(values) > 1 else "")
+
             norms = [r["z_star_norm"] / r["z_norm"] for r in group if "z_star_norm" in r]
-            body.append([d, NAMES.get(m, m), str(n), v or "-",
-                         f"{np.mean(accuracy):.1f}" + (f" +- {np.std(accuracy):.1f}"
-                                                       if len(accuracy) > 1 else ""),
-                         f"{np.mean(norms):.2f}" if norms else "-", str(len(group))])
+            body.append([d, NAMES.get(m, m), str(n), v or "-", percent("accuracy"),
+                         percent("train_accuracy"), f"{np.mean(norms):.2f}" if norms else "-",
+                         str(len(group))])
         pairs = sorted({r["pairs"] for r in ordered})
         block("(i) Do the learned preferences order pairs no run trained on?",
-              ["dataset", "method", "labels", "variant", "accuracy (%)",
-               "norm of z* / mean norm of z", "seeds"], body, ordered,
+              ["dataset", "method", "labels", "variant", "fresh pairs (%)",
+               "its own labels (%)", "norm of z* / mean norm of z", "seeds"], body, ordered,
               f"Share of {'/'.join(map(str, pairs))} fresh scripted pairs (the same pairs for "
               "every run on a dataset, drawn with a seed no run trains on) whose preferred "
               "segment OPPO places nearer to z*, or IQL+r_psi's reward model gives the higher "
-              "return. The norm ratio: z*'s norm over the mean norm of those segments' "
-              "embeddings (1 would put z* among them).")
+              "return; beside it, the same share on the run's own training labels (a large "
+              "gap: the labels were memorised, not generalised). The norm ratio: z*'s norm "
+              "over the mean norm of those segments' embeddings (1 would put z* among them).")
     spaces = [r for r in rows if r["method"] == "zspace"]
     if spaces:
         out.extend(["### z-space: where z* sits among 1000 dataset windows (seed 0)", "",

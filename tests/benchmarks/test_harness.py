@@ -282,13 +282,14 @@ def test_context_use_gets_a_table(tmp_path):
 
 def test_preference_orderings_get_a_table_and_rerun_as_their_runs(tmp_path):
     rows = [{**_row("prefs", s, None), "of": "oppo", "accuracy": a, "pairs": 1000,
-             "z_star_norm": 4.0 + s, "z_norm": 1.0} for s, a in ((0, 0.75), (1, 0.85))]
+             "train_accuracy": 0.98, "z_star_norm": 4.0 + s, "z_norm": 1.0}
+            for s, a in ((0, 0.75), (1, 0.85))]
     rows.append({**_row("prefs", 0, None), "of": "iql+rpsi", "accuracy": 0.98, "pairs": 1000})
     out = tmp_path / "RESULTS.md"
     tables.write_tables(rows, out)
     text = out.read_text()
-    assert "| hopper-medium | OPPO | 1000 | - | 80.0 +- 5.0 | 4.50 | 2 |" in text
-    assert "| hopper-medium | IQL+r_psi | 1000 | - | 98.0 | - | 1 |" in text
+    assert "| hopper-medium | OPPO | 1000 | - | 80.0 +- 5.0 | 98.0 +- 0.0 | 4.50 | 2 |" in text
+    assert "| hopper-medium | IQL+r_psi | 1000 | - | 98.0 | - | - | 1 |" in text  # older row
     assert tables.reproduce(rows).startswith(
         "python benchmarks/harness.py run --datasets hopper-medium --methods iql+rpsi,oppo ")
 
@@ -300,8 +301,10 @@ def test_every_run_on_a_dataset_is_scored_on_the_same_fresh_pairs(tmp_path, monk
     monkeypatch.setattr(harness, "RUNS", tmp_path / "runs")
     spec = harness.RunSpec.of({**_row("oppo", 0, 0.0), "segment_len": 5})
     first = harness.prefs_row(spec, trained, dataset, 1.0)
-    files = list((tmp_path / "runs" / "prefs").iterdir())
-    assert [f.name for f in files] == ["hopper-medium-test-l1000-s10000-k5.zip"]
+    files = sorted((tmp_path / "runs" / "prefs").iterdir())
+    assert [f.name for f in files] == ["hopper-medium-l1000-s0-k5.zip",  # its own labels
+                                       "hopper-medium-test-l1000-s10000-k5.zip"]
+    files = files[1:]
     test = PreferenceSet.load(files[0])
     assert len(test) == harness.TEST_PAIRS and first["pairs"] == len(test)
     other = harness.prefs_row(harness.RunSpec.of({**_row("oppo", 2, 0.0), "segment_len": 5}),
@@ -309,6 +312,10 @@ def test_every_run_on_a_dataset_is_scored_on_the_same_fresh_pairs(tmp_path, monk
     assert other["accuracy"] == first["accuracy"]  # the same model on the same pairs
     assert (first["method"], first["of"], first["seed"], other["seed"]) == ("prefs", "oppo", 0, 2)
     assert "normalized" not in first and harness.describe(first).startswith("oppo orders ")
+    from oppo_sb.analysis import preference_ordering
+
+    own = harness.preferences_for(spec, dataset)  # the run's training labels
+    assert first["train_accuracy"] == preference_ordering(trained, dataset, own).accuracy
 
 
 def test_deploy_adds_the_deployment_rows_of_saved_runs(tmp_path, monkeypatch, trained,
