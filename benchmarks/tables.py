@@ -370,11 +370,15 @@ def write_tables(rows: list[dict[str, Any]], path: Path,
              "on 10 episodes.", "",
              "Machine: " + "; ".join(machines) if machines else "No results yet.", ""]
     lines.extend(summary_section(rows))
+    notes = path.with_name(f"{path.stem}_NOTES.md")  # RESULTS.md reads RESULTS_NOTES.md
+    if notes.exists():
+        lines.extend(["What the tables show, where the aim stands and what the measurements "
+                      "point to: [Reading these numbers](#reading-these-numbers), at the end.",
+                      ""])
     for (steps, preset), group in sorted(groups.items()):
         lines.extend(budget_section(group, steps, preset, source))
     if manipulation:
         lines.extend(manipulation_section(manipulation))
-    notes = path.with_name(f"{path.stem}_NOTES.md")  # RESULTS.md reads RESULTS_NOTES.md
     if notes.exists():
         lines.extend(["## Reading these numbers", "", notes.read_text().strip(), ""])
     from oppo_sb.save_util import atomic_bytes
