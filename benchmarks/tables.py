@@ -372,9 +372,8 @@ def write_tables(rows: list[dict[str, Any]], path: Path,
     lines.extend(summary_section(rows))
     notes = path.with_name(f"{path.stem}_NOTES.md")  # RESULTS.md reads RESULTS_NOTES.md
     if notes.exists():
-        lines.extend(["What the tables show, where the aim stands and what the measurements "
-                      "point to: [Reading these numbers](#reading-these-numbers), at the end.",
-                      ""])
+        lines.extend(["What the tables show and what they point to: [Reading these "
+                      "numbers](#reading-these-numbers), at the end.", ""])
     for (steps, preset), group in sorted(groups.items()):
         lines.extend(budget_section(group, steps, preset, source))
     if manipulation:
