@@ -735,8 +735,13 @@ def inspect_model(
     segments: int = typer.Option(1000, help="Dataset windows to embed."),
     plot: Path = typer.Option(None, help="Save a PCA picture of the embeddings here (PNG)."),
     seed: int = typer.Option(0, help="Seed of the window sampling."),
+    preferences: Path = typer.Option(
+        None, "--preferences", "-p",
+        help="Labelled pairs to order by distance to z* (held-out labels show whether the "
+             "model learned the labels or memorised them)."),
 ) -> None:
-    """Print a model's config and where z* sits among dataset segment embeddings."""
+    """Print a model's config, where z* sits among dataset segment embeddings, how much the
+    policy reads z and, with --preferences, how well z* orders those pairs."""
     from oppo_sb import OPPO
 
     _check_counts(("--segments", segments, 2), ("--seed", seed, 0))
@@ -769,6 +774,15 @@ def inspect_model(
                   f"window's z {use.shuffled:.4f}, deployed context {use.deployed:.4f} "
                   f"(action variance {use.action_variance:.4f}); the further own is "
                   "below another's, the more the policy reads z.")
+    if preferences is not None:
+        from oppo_sb.analysis import preference_ordering
+        from oppo_sb.preferences import PreferenceSet
+
+        order = preference_ordering(model, data, PreferenceSet.load(preferences))
+        console.print(f"z* orders {order.accuracy:.1%} of the {order.pairs} pairs in "
+                      f"{preferences} (preferred segment nearer z*; ties left out); |z*| "
+                      f"{order.z_star_norm:.2f} against the segments' mean |z| "
+                      f"{order.z_norm:.2f}.")
     if plot is not None:
         plot_z_space(space, plot)
         console.print(f"saved {plot}")

@@ -1,6 +1,7 @@
 """The oppo-sb command, driven through typer's CliRunner on tiny data."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -69,6 +70,9 @@ def test_end_to_end_build_label_train_evaluate(store):
     assert inspected.exit_code == 0, inspected.output
     assert "z* percentile" in inspected.output and (store / "z.png").exists()
     assert "own z" in inspected.output and "deployed context" in inspected.output
+    ordered = invoke("inspect", store / "m.zip", "--segments", "50", "-p", store / "prefs")
+    assert ordered.exit_code == 0, ordered.output
+    assert re.search(r"z\* orders \d+\.\d% of the 50 pairs in ", ordered.output)
     resumed = invoke("train", "--dataset", "minari:pointgoal-medium", "-p", store / "prefs",
                      "--steps", "30", "-o", store / "m2.zip", "--resume", store / "m.zip",
                      "--eval-episodes", "1")
