@@ -305,7 +305,7 @@ def _score_row(spec: RunSpec, method: str, returns: list[float], wall: float,
                    returns=[float(r) for r in returns]), **extra}
 
 
-def test_preferences(spec: RunSpec, data: Any) -> Any:
+def fresh_pairs(spec: RunSpec, data: Any) -> Any:
     """The dataset's fresh pairs (:data:`TEST_PAIRS`), made once and shared by every run."""
     from oppo_sb import PreferenceSet, scripted_preferences
 
@@ -325,7 +325,7 @@ def prefs_row(spec: RunSpec, model: Any, data: Any, wall: float) -> dict[str, An
     reward model's return (``model`` is then that reward model)."""
     from oppo_sb.analysis import preference_ordering
 
-    test, train = test_preferences(spec, data), preferences_for(spec, data)
+    test, train = fresh_pairs(spec, data), preferences_for(spec, data)
     if spec.method == "iql+rpsi":
         fields = {"accuracy": model.accuracy(data, test), "pairs": len(test),
                   "train_accuracy": model.accuracy(data, train)}
