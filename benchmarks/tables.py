@@ -221,8 +221,9 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str,
               f"Share of {'/'.join(map(str, pairs))} fresh scripted pairs (the same pairs for "
               "every run on a dataset, drawn with a seed no run trains on) whose preferred "
               "segment OPPO places nearer to z*, or IQL+r_psi's reward model gives the higher "
-              "return; beside it, the same share on the run's own training labels (a large "
-              "gap: the labels were memorised, not generalised). The norm ratio: z*'s norm "
+              "return; beside it, the same share on the run's own label set (both methods "
+              "train on 90% of it and hold out a tenth; a large gap: the labels were "
+              "memorised, not generalised). The norm ratio: z*'s norm "
               "over the mean norm of those segments' embeddings (1 would put z* among them).")
     spaces = [r for r in rows if r["method"] == "zspace"]
     if spaces:
