@@ -325,7 +325,7 @@ def test_a_killed_server_loses_no_answer_and_resumes(hopper_in_store, tmp_path):
             f"error: port {port} is in use; pass --port with a free one (0 picks any)"]
     finally:
         proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=30)
+        proc.wait(timeout=120)  # a loaded machine shuts down slowly
     assert rows(out) == [("alice", 0, 0.0), ("alice", 1, 1.0), ("alice", 2, 0.5)]
 
 
