@@ -283,6 +283,7 @@ def train(
                       logger=None if log_dir is None else configure(str(log_dir),
                                                                     ["csv", "tensorboard"]))
     console.print(f"Saved {with_zip_suffix(output)} ({model.num_timesteps} gradient steps).")
+    _report_ordering(model, data, prefs)
     if env_id is None or data.rewards is None or eval_episodes == 0:
         return
     mean, std = _evaluate(model, env_id, eval_episodes, seed)
@@ -292,6 +293,21 @@ def train(
     for label, value in (("dataset best", returns.max()), ("dataset mean", returns.mean()),
                          ("dataset worst", returns.min())):
         console.print(_score_line(label, float(value), None, refs), highlight=False)
+
+
+def _report_ordering(model: Any, data: Any, prefs: Any) -> None:
+    """How z* orders the labels it trained on and the ones it held out (a wide gap: the
+    labels were memorised rather than learned; more labels are the remedy)."""
+    from oppo_sb.analysis import preference_ordering
+
+    trained, held_out = prefs.train_val_split(model.config.pref_val_fraction, model.seed)
+    if held_out is None:
+        return
+    seen, unseen = (preference_ordering(model, data, part) for part in (trained, held_out))
+    console.print(f"z* orders {seen.accuracy:.1%} of the {seen.pairs} training pairs and "
+                  f"{unseen.accuracy:.1%} of the {unseen.pairs} held-out ones (preferred "
+                  "segment nearer z*); a wide gap means the labels were memorised.",
+                  highlight=False)
 
 
 # -------------------------------------------------------------------------------- evaluate

@@ -57,6 +57,8 @@ def test_end_to_end_build_label_train_evaluate(store):
                      "--log-dir", store / "logs", *TINY)
     assert trained.exit_code == 0, trained.output
     assert "policy under z*" in trained.output and "dataset best" in trained.output
+    assert re.search(r"z\* orders \d+\.\d% of the 45 training pairs and \d+\.\d% of the 5 "
+                     r"held-out ones", " ".join(trained.output.split()))
     assert (store / "logs" / "progress.csv").exists()
     model = OPPO.load(store / "m.zip")
     assert model.num_timesteps == 20 and model.env_id == "oppo_sb/PointGoal-v0"
@@ -72,7 +74,7 @@ def test_end_to_end_build_label_train_evaluate(store):
     assert "own z" in inspected.output and "deployed context" in inspected.output
     ordered = invoke("inspect", store / "m.zip", "--segments", "50", "-p", store / "prefs")
     assert ordered.exit_code == 0, ordered.output
-    assert re.search(r"z\* orders \d+\.\d% of the 50 pairs in ", ordered.output)
+    assert re.search(r"z\* orders \d+\.\d% of the 50 pairs in ", " ".join(ordered.output.split()))
     resumed = invoke("train", "--dataset", "minari:pointgoal-medium", "-p", store / "prefs",
                      "--steps", "30", "-o", store / "m2.zip", "--resume", store / "m.zip",
                      "--eval-episodes", "1")
