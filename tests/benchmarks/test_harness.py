@@ -318,6 +318,26 @@ def test_every_run_on_a_dataset_is_scored_on_the_same_fresh_pairs(tmp_path, monk
     assert first["train_accuracy"] == preference_ordering(trained, dataset, own).accuracy
 
 
+def test_the_two_step_baseline_is_scored_by_its_reward_model_on_the_same_pairs(
+        tmp_path, monkeypatch, dataset):
+    import oppo_sb.minari_io
+    from oppo_sb.reward import RewardModel
+
+    monkeypatch.setattr(harness, "RUNS", tmp_path / "runs")
+    monkeypatch.setattr(oppo_sb.minari_io, "as_trajectory_dataset", lambda spec: dataset)
+    spec = harness.RunSpec.of({**_row("iql+rpsi", 0, 0.0), "segment_len": 5})
+    labels = harness.preferences_for(spec, dataset)
+    model = RewardModel.for_dataset(dataset, hidden=(32,), seed=0, device="cpu")
+    model.fit(dataset, labels, steps=200, batch_size=32, learning_rate=1e-3)
+    model.save(harness.reward_model_file(spec))
+    row = harness.reward_prefs_row(spec, "test/toy-v0", 1.0)
+    fresh = harness.fresh_pairs(spec, dataset)
+    assert (row["method"], row["of"], row["pairs"]) == ("prefs", "iql+rpsi", len(fresh))
+    assert row["accuracy"] == model.accuracy(dataset, fresh)
+    assert row["train_accuracy"] == model.accuracy(dataset, labels) > 0.7  # it learned them
+    assert "z_star_norm" not in row
+
+
 def test_deploy_adds_the_deployment_rows_of_saved_runs(tmp_path, monkeypatch, trained,
                                                        dataset):
     import argparse
