@@ -45,7 +45,8 @@ def one_grid(scheduler: str, runs: int, seconds: float, folder: Path) -> float:
         methods="bc", datasets="hopper-medium", labels="1000", variant=None,
         seeds=",".join(map(str, range(runs))), steps=1, preset="cpu", segment_len=20,
         horizon=None, threads=1, checkpoint_every=0, track_best=False, results=results,
-        jobs=os.cpu_count() or 1, scheduler=scheduler, address=None, gpus_per_run=0.0)
+        jobs=os.cpu_count() or 1, scheduler=scheduler, address=None, gpus_per_run=0.0,
+        device="cpu")
     started = time.perf_counter()
     harness.command_run(args)
     wall = time.perf_counter() - started
