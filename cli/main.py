@@ -303,7 +303,11 @@ def _report_ordering(model: Any, data: Any, prefs: Any) -> None:
     trained, held_out = prefs.train_val_split(model.config.pref_val_fraction, model.seed)
     if held_out is None:
         return
-    seen, unseen = (preference_ordering(model, data, part) for part in (trained, held_out))
+    try:  # a report: the model is saved already, so it must not turn success into failure
+        seen, unseen = (preference_ordering(model, data, part) for part in (trained, held_out))
+    except OPPOError as exc:
+        console.print(f"z*'s ordering of the labels not reported: {exc}", highlight=False)
+        return
     console.print(f"z* orders {seen.accuracy:.1%} of the {seen.pairs} training pairs and "
                   f"{unseen.accuracy:.1%} of the {unseen.pairs} held-out ones (preferred "
                   "segment nearer z*); a wide gap means the labels were memorised.",

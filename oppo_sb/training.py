@@ -57,6 +57,7 @@ def train(data: TrajectoryDataset, prefs: PreferenceSet, config: OPPOConfig,
                      device=device, precision=precision)
     if logger is not None:
         model.set_logger(logger)
+    model._check_data(data, prefs)  # before anything is written, also when no step is left
     every = checkpoint_every or max(total_steps - model.num_timesteps, 1)
     done = model.num_timesteps >= total_steps
     while not done:

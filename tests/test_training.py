@@ -52,3 +52,13 @@ def test_resume_continues_a_saved_model_to_the_total(dataset, prefs, tmp_path):
                  device="cpu")
     assert first.num_timesteps == 10 and more.num_timesteps == 25
     assert OPPO.load(tmp_path / "b.zip").num_timesteps == 25
+
+
+def test_labels_of_another_dataset_are_refused_before_anything_is_written(prefs, tmp_path):
+    from oppo_sb.envs import toy_dataset
+
+    other = toy_dataset(12, seed=3)  # not the dataset the labels point into
+    for steps in (0, 5):  # with no step to take, too
+        with pytest.raises(OPPOError, match="made for another version of the dataset"):
+            train(other, prefs, TINY, steps, tmp_path / "m")
+        assert list(tmp_path.iterdir()) == []
