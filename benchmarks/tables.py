@@ -60,6 +60,17 @@ def canonical_variant(dataset: str, variant: str) -> str:
     return ",".join(item for item in variant.split(",") if item and not restated(item))
 
 
+def shown_variant(row: dict[str, Any]) -> str:
+    """The row's variant as the tables group it: its config changes and, where the teacher
+    scored more steps than the segment (``--horizon``), ``horizon=H``, so runs that differ
+    only in their labels' teacher never share a cell."""
+    variant = canonical_variant(row["dataset"], row["variant"])
+    horizon = row.get("horizon") or row.get("segment_len")
+    if horizon and horizon != row.get("segment_len", horizon):
+        variant = ",".join(v for v in (variant, f"horizon={horizon}") if v)
+    return variant
+
+
 def cell(rows: Sequence[dict[str, Any]]) -> str:
     scores = [r["normalized"] for r in rows if r.get("normalized") is not None]
     if not scores:
@@ -347,7 +358,14 @@ def reproduce(rows: Sequence[dict[str, Any]], results: str = "") -> str:
     labels = sorted({r["labels"] for r in rows})
     if labels != [DEFAULT_LABELS]:
         parts.append("--labels " + ",".join(map(str, labels)))
-    parts += [f"--variant {v}" for v in sorted({r["variant"] for r in rows if r["variant"]})]
+    def config_part(variant: str) -> str:
+        return ",".join(v for v in variant.split(",") if v and not v.startswith("horizon="))
+
+    parts += [f"--variant {v}" for v in sorted({config_part(r["variant"]) for r in rows}) if v]
+    horizons = sorted({int(v.split("=")[1]) for r in rows for v in r["variant"].split(",")
+                       if v.startswith("horizon=")})
+    if horizons:
+        parts.append("--horizon " + ",".join(map(str, horizons)))
     if results and results != MAIN_RESULTS:
         parts.append(f"--results {results}")
     return " ".join(parts)
@@ -357,7 +375,7 @@ def write_tables(rows: list[dict[str, Any]], path: Path,
                  command: str = "python benchmarks/harness.py table",
                  source: str = "benchmarks/results.jsonl") -> None:
     groups: dict[tuple[int, str], list[dict[str, Any]]] = defaultdict(list)
-    rows = [{**r, "variant": canonical_variant(r["dataset"], r["variant"])} for r in rows]
+    rows = [{**r, "variant": shown_variant(r)} for r in rows]
     manipulation = [r for r in rows if "success_rate" in r and "@" not in r["method"]]
     robot_data = {r["dataset"] for r in manipulation}
     rows = [r for r in rows if r["dataset"] not in robot_data]

@@ -596,3 +596,16 @@ def test_an_interrupted_d3rlpy_baseline_resumes_bit_exact(tmp_path, minari_store
     assert a.keys() == b.keys() and len(a) > 4  # weights and optimiser state
     for name in a:
         assert torch.equal(a[name], b[name]), name
+
+
+def test_runs_labelled_by_another_teacher_get_their_own_rows(tmp_path):
+    plain = {**_row("oppo", 0, 20.0, variant="alpha=0.05"), "segment_len": 20, "horizon": 20}
+    far = {**plain, "normalized": 30.0, "horizon": 200}
+    out = tmp_path / "RESULTS.md"
+    tables.write_tables([plain, far], out)
+    text = out.read_text()
+    assert "| dataset | appendix (YAML) | alpha=0.05 | alpha=0.05,horizon=200 |" in text
+    assert "| hopper-medium | - | 20.0 (n=1) | 30.0 (n=1) |" in text
+    command = tables.reproduce([tables.shown_variant(far) and {**far, "variant":
+                                                                tables.shown_variant(far)}])
+    assert command.endswith("--variant alpha=0.05 --horizon 200")
