@@ -65,10 +65,15 @@ def shown_variant(row: dict[str, Any]) -> str:
     scored more steps than the segment (``--horizon``), ``horizon=H``, so runs that differ
     only in their labels' teacher never share a cell."""
     variant = canonical_variant(row["dataset"], row["variant"])
-    horizon = row.get("horizon") or row.get("segment_len")
-    if horizon and horizon != row.get("segment_len", horizon):
-        variant = ",".join(v for v in (variant, f"horizon={horizon}") if v)
-    return variant
+    horizon = _other_horizon(row)
+    return ",".join(v for v in (variant, f"horizon={horizon}") if v) if horizon else variant
+
+
+def _other_horizon(row: dict[str, Any]) -> int | None:
+    """The teacher's horizon where it is not the segment length (rows older than the field
+    have none)."""
+    horizon = row.get("horizon")
+    return horizon if horizon and horizon != row.get("segment_len") else None
 
 
 def cell(rows: Sequence[dict[str, Any]]) -> str:
@@ -362,8 +367,7 @@ def reproduce(rows: Sequence[dict[str, Any]], results: str = "") -> str:
         return ",".join(v for v in variant.split(",") if v and not v.startswith("horizon="))
 
     parts += [f"--variant {v}" for v in sorted({config_part(r["variant"]) for r in rows}) if v]
-    horizons = sorted({int(v.split("=")[1]) for r in rows for v in r["variant"].split(",")
-                       if v.startswith("horizon=")})
+    horizons = sorted({h for r in rows if (h := _other_horizon(r))})
     if horizons:
         parts.append("--horizon " + ",".join(map(str, horizons)))
     if results and results != MAIN_RESULTS:

@@ -300,7 +300,7 @@ def _report_ordering(model: Any, data: Any, prefs: Any) -> None:
     labels were memorised rather than learned; more labels are the remedy)."""
     from oppo_sb.analysis import preference_ordering
 
-    trained, held_out = prefs.train_val_split(model.config.pref_val_fraction, model.seed)
+    trained, held_out = model.split_preferences(prefs)
     if held_out is None:
         return
     try:  # a report: the model is saved already, so it must not turn success into failure

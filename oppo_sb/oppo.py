@@ -281,7 +281,7 @@ class OPPO:
                 self._env_spec = data.env_spec
         self.reset()  # actions from before training are no history of this policy
         self.trained_precision = self.precision
-        train_prefs, val_prefs = prefs.train_val_split(self.config.pref_val_fraction, self.seed)
+        train_prefs, val_prefs = self.split_preferences(prefs)
         if reset_num_timesteps:
             self.num_timesteps = 0
         if not self._custom_logger:
@@ -420,6 +420,12 @@ class OPPO:
                        rows: np.ndarray) -> tuple[TensorBatch, TensorBatch]:
         seg_i, seg_j = prefs.segments(data, rows)
         return self._to_torch(seg_i), self._to_torch(seg_j)
+
+    def split_preferences(self, prefs: PreferenceSet) -> tuple[PreferenceSet,
+                                                                 PreferenceSet | None]:
+        """(trained on, held out): the split :meth:`learn` makes of ``prefs`` (the ``split``
+        column, else a ``pref_val_fraction`` seeded by the model's seed)."""
+        return prefs.train_val_split(self.config.pref_val_fraction, self.seed)
 
     def _embedded_pairs(self, data: TrajectoryDataset, prefs: PreferenceSet, rows: np.ndarray
                         ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
