@@ -103,6 +103,45 @@ def commands(rows: Iterable[dict[str, Any]]) -> list[str]:
     return [f"    {c}" for c in seen]
 
 
+ORDERING_TITLE = "(i) Do the learned preferences order pairs no run trained on?"
+
+
+def ordering_table(ordered: list[dict[str, Any]]) -> tuple[list[str], list[list[str]]]:
+    """Header and body of table (i) from the ``prefs`` rows: per dataset, method, labels and
+    variant, the share of fresh pairs and of the run's own labels it orders."""
+    keys = sorted({(r["dataset"], r["of"], r["labels"], r["variant"]) for r in ordered},
+                  key=lambda k: (k[0], COMPARISON.index(k[1]) if k[1] in COMPARISON else 9,
+                                 k[1], k[2], k[3]))
+    body = []
+    for d, m, n, v in keys:
+        group = select(ordered, dataset=d, of=m, labels=n, variant=v)
+
+        def percent(field: str, group: list[dict[str, Any]] = group) -> str:
+            values = [100 * r[field] for r in group if field in r]
+            if not values:
+                return "-"
+            return f"{np.mean(values):.1f}" + (f" +- {np.std(values):.1f}"
+                                               if len(values) > 1 else "")
+
+        norms = [r["z_star_norm"] / r["z_norm"] for r in group if "z_star_norm" in r]
+        body.append([d, NAMES.get(m, m), str(n), v or "-", percent("accuracy"),
+                     percent("train_accuracy"), f"{np.mean(norms):.2f}" if norms else "-",
+                     str(len(group))])
+    return (["dataset", "method", "labels", "variant", "fresh pairs (%)", "its own labels (%)",
+             "norm of z* / mean norm of z", "seeds"], body)
+
+
+def ordering_note(ordered: list[dict[str, Any]]) -> str:
+    pairs = sorted({r["pairs"] for r in ordered})
+    return (f"Share of {'/'.join(map(str, pairs))} fresh scripted pairs (the same pairs for "
+            "every run on a dataset, drawn with a seed no run trains on) whose preferred "
+            "segment OPPO places nearer to z*, or IQL+r_psi's reward model gives the higher "
+            "return; beside it, the same share on the run's own label set (both methods "
+            "train on 90% of it and hold out a tenth; a large gap: the labels were "
+            "memorised, not generalised). The norm ratio: z*'s norm "
+            "over the mean norm of those segments' embeddings (1 would put z* among them).")
+
+
 def budget_section(rows: list[dict[str, Any]], steps: int, preset: str,
                    results: str = "") -> list[str]:
     out = [f"## Budget: {steps} gradient steps, `{preset}` preset", ""]
@@ -213,34 +252,7 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str,
               "what the other tables show.")
     ordered = [r for r in rows if r["method"] == "prefs"]
     if ordered:
-        keys = sorted({(r["dataset"], r["of"], r["labels"], r["variant"]) for r in ordered},
-                      key=lambda k: (k[0], COMPARISON.index(k[1]) if k[1] in COMPARISON else 9,
-                                     k[1], k[2], k[3]))
-        body = []
-        for d, m, n, v in keys:
-            group = select(ordered, dataset=d, of=m, labels=n, variant=v)
-            def percent(field: str, group: list[dict[str, Any]] = group) -> str:
-                values = [100 * r[field] for r in group if field in r]
-                if not values:
-                    return "-"
-                return f"{np.mean(values):.1f}" + (f" +- {np.std(values):.1f}"
-                                                   if len(values) > 1 else "")
-
-            norms = [r["z_star_norm"] / r["z_norm"] for r in group if "z_star_norm" in r]
-            body.append([d, NAMES.get(m, m), str(n), v or "-", percent("accuracy"),
-                         percent("train_accuracy"), f"{np.mean(norms):.2f}" if norms else "-",
-                         str(len(group))])
-        pairs = sorted({r["pairs"] for r in ordered})
-        block("(i) Do the learned preferences order pairs no run trained on?",
-              ["dataset", "method", "labels", "variant", "fresh pairs (%)",
-               "its own labels (%)", "norm of z* / mean norm of z", "seeds"], body, ordered,
-              f"Share of {'/'.join(map(str, pairs))} fresh scripted pairs (the same pairs for "
-              "every run on a dataset, drawn with a seed no run trains on) whose preferred "
-              "segment OPPO places nearer to z*, or IQL+r_psi's reward model gives the higher "
-              "return; beside it, the same share on the run's own label set (both methods "
-              "train on 90% of it and hold out a tenth; a large gap: the labels were "
-              "memorised, not generalised). The norm ratio: z*'s norm "
-              "over the mean norm of those segments' embeddings (1 would put z* among them).")
+        block(ORDERING_TITLE, *ordering_table(ordered), ordered, ordering_note(ordered))
     spaces = [r for r in rows if r["method"] == "zspace"]
     if spaces:
         out.extend(["### z-space: where z* sits among 1000 dataset windows (seed 0)", "",
@@ -256,8 +268,10 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str,
     return out
 
 
-def manipulation_section(rows: list[dict[str, Any]]) -> list[str]:
-    """Success rates on the robosuite tasks (no D4RL-style normalisation exists there)."""
+def manipulation_section(rows: list[dict[str, Any]],
+                         ordered: Sequence[dict[str, Any]] = ()) -> list[str]:
+    """Success rates on the robosuite tasks (no D4RL-style normalisation exists there) and,
+    from ``ordered`` (their ``prefs`` rows), how well the learned preferences order pairs."""
     out = ["## Manipulation: success rate of the final policy (OPPO under z*)", ""]
 
     def key(r: dict[str, Any]) -> tuple[Any, ...]:
@@ -277,6 +291,10 @@ def manipulation_section(rows: list[dict[str, Any]]) -> list[str]:
     out.extend(markdown(["dataset", "method", "steps", "preset", "labels", "success", "seeds",
                          "episodes", "return"], body))
     out.extend(["", "Produced by:", "", *commands(rows), ""])
+    if ordered:
+        out.extend([f"### {ORDERING_TITLE}", "", ordering_note(list(ordered)), "",
+                    *markdown(*ordering_table(list(ordered))), "",
+                    "Produced by:", "", *commands(ordered), ""])
     return out
 
 
@@ -382,6 +400,7 @@ def write_tables(rows: list[dict[str, Any]], path: Path,
     rows = [{**r, "variant": shown_variant(r)} for r in rows]
     manipulation = [r for r in rows if "success_rate" in r and "@" not in r["method"]]
     robot_data = {r["dataset"] for r in manipulation}
+    robot_prefs = [r for r in rows if r["dataset"] in robot_data and r["method"] == "prefs"]
     rows = [r for r in rows if r["dataset"] not in robot_data]
     for r in rows:
         groups[(r["steps"], r["preset"])].append(r)
@@ -400,7 +419,7 @@ def write_tables(rows: list[dict[str, Any]], path: Path,
     for (steps, preset), group in sorted(groups.items()):
         lines.extend(budget_section(group, steps, preset, source))
     if manipulation:
-        lines.extend(manipulation_section(manipulation))
+        lines.extend(manipulation_section(manipulation, robot_prefs))
     if notes.exists():
         lines.extend(["## Reading these numbers", "", notes.read_text().strip(), ""])
     from oppo_sb.save_util import atomic_bytes

@@ -258,10 +258,15 @@ def test_manipulation_rows_get_a_success_table(tmp_path):
     rows.append({**_row("oppo@z_low", 0, None, dataset="oppo-sb/lift/mixed-v0"), "score": 3.0})
     rows.append({**_row("bc", 0, None, dataset="oppo-sb/lift/mixed-v0"), "success_rate": 0.3,
                  "score": 9.0, "returns": [9.0] * 50})
+    rows.append({**_row("prefs", 0, None, dataset="oppo-sb/lift/mixed-v0"), "of": "oppo",
+                 "accuracy": 0.75, "train_accuracy": 0.975, "pairs": 1000, "z_star_norm": 4.0,
+                 "z_norm": 1.0})
     out = tmp_path / "RESULTS.md"
     tables.write_tables([*rows, _row("oppo", 0, 50.0)], out)
     text = out.read_text()
     section = text.split("## Manipulation")[1]
+    # the learned preferences' ordering of fresh pairs is shown for the task too
+    assert "| oppo-sb/lift/mixed-v0 | OPPO | 1000 | - | 75.0 | 97.5 | 4.00 | 1 |" in section
     assert "| oppo-sb/lift/mixed-v0 | OPPO | 1000 | cpu | 1000 | 60% +- 10 | 2 | 50 | 20.0 |" \
         in section
     assert "| oppo-sb/lift/mixed-v0 | BC | 1000 | cpu | 1000 | 30% | 1 | 50 | 9.0 |" in section
