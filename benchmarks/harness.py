@@ -44,6 +44,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
+import functools
 import itertools
 import json
 import os
@@ -513,9 +514,12 @@ def job_d3rlpy(spec: RunSpec) -> list[dict[str, Any]]:
         raise SystemExit(f"{spec.method} on {spec.dataset}: {reason}")
     extra: dict[str, Any] = {}
     started = time.perf_counter()
-    source_id = dataset_id
+    labelled = None  # the source data as trajectories, read once for IQL+r_psi
     if spec.method == "iql+rpsi":
-        dataset_id, extra = relabelled(spec, dataset_id)
+        from oppo_sb.minari_io import as_trajectory_dataset
+
+        labelled = as_trajectory_dataset(f"minari:{dataset_id}")
+        dataset_id, extra = relabelled(spec, dataset_id, labelled)
     algo = spec.method.split("+")[0]
     cfg = oppo_config(dataclasses.replace(spec, method="oppo", variant=""))
     cmd = [str(D3RLPY_PYTHON), str(HERE / "d3rlpy_baselines.py"), algo, dataset_id,
@@ -549,8 +553,8 @@ def job_d3rlpy(spec: RunSpec) -> list[dict[str, Any]]:
     rows = [_score_row(spec, spec.method, returns, wall, minari_ref_scores(source),
                        train_wall_s=out["train_wall_s"], d3rlpy=out["d3rlpy"],
                        target_return=out["target_return"], **extra)]
-    if spec.method == "iql+rpsi":
-        rows.append(reward_prefs_row(spec, source_id, wall))
+    if labelled is not None:
+        rows.append(reward_prefs_row(spec, labelled, wall))
     return rows
 
 
@@ -559,24 +563,24 @@ def reward_model_file(spec: RunSpec) -> Path:
     return RUNS / slug(spec.dataset) / f"reward-{spec.label_tag()}.zip"
 
 
-def reward_prefs_row(spec: RunSpec, dataset_id: str, wall: float) -> dict[str, Any]:
-    from oppo_sb.minari_io import as_trajectory_dataset
+def reward_prefs_row(spec: RunSpec, data: Any, wall: float) -> dict[str, Any]:
     from oppo_sb.reward import RewardModel
 
     model = RewardModel.load(reward_model_file(spec), device="cpu")
-    return prefs_row(spec, model, as_trajectory_dataset(f"minari:{dataset_id}"), wall)
+    return prefs_row(spec, model, data, wall)
 
 
-def relabelled(spec: RunSpec, dataset_id: str) -> tuple[str, dict[str, Any]]:
-    """Fit the Bradley-Terry model on this run's labels and relabel the dataset (cached)."""
-    from oppo_sb.minari_io import as_trajectory_dataset, local_ids
+def relabelled(spec: RunSpec, dataset_id: str, data: Any) -> tuple[str, dict[str, Any]]:
+    """Fit the Bradley-Terry model on this run's labels (drawn from ``data``, the dataset's
+    trajectories) and relabel the dataset (cached)."""
+    from oppo_sb.minari_io import local_ids
     from oppo_sb.reward import RewardModel, relabel_with_preferences, relabelled_id
 
     target = relabelled_id(dataset_id, f"rpsi-{spec.label_tag()}")
     model_file = reward_model_file(spec)
     if target in local_ids() and model_file.exists():
         return target, {"reward_model": RewardModel.load(model_file, device="cpu").metrics}
-    prefs = preferences_for(spec, as_trajectory_dataset(f"minari:{dataset_id}"))
+    prefs = preferences_for(spec, data)
     _, _, metrics = relabel_with_preferences(
         dataset_id, prefs, target, save_to=model_file, replace=True, seed=spec.seed,
         device="cpu", steps=REWARD_MODEL_STEPS)
@@ -765,10 +769,13 @@ def command_deploy(args: argparse.Namespace) -> None:
     import torch
 
     from oppo_sb import OPPO
-    from oppo_sb.minari_io import as_trajectory_dataset, resolve_dataset_id
+    from oppo_sb.minari_io import as_trajectory_dataset
 
     torch.set_num_threads(args.threads)
     rows = load_results(args.results)
+    data = functools.cache(lambda dataset: as_trajectory_dataset(f"minari:{dataset}"))
+    # one model in memory at a time, read once for both passes below
+    model = functools.lru_cache(maxsize=1)(lambda path: OPPO.load(path, device="cpu"))
 
     present: dict[tuple[Any, ...], set[str]] = {}  # run key -> its rows' methods
     for r in rows:
@@ -786,18 +793,14 @@ def command_deploy(args: argparse.Namespace) -> None:
     runs = [RunSpec.of(r) for r in rows if r["method"] in ("oppo", "oppo-a")
             and RunSpec.of(r).final_model_file.exists()]
     todo = [(run, *need) for run in runs if any(need := missing(run))]
-    data: dict[str, Any] = {}
     walls = {RunSpec.of(r).key: r["wall_s"] for r in rows}
     for run, deploy, extremes in todo:
-        if run.dataset not in data:
-            data[run.dataset] = as_trajectory_dataset(f"minari:{run.dataset}")
-        model = OPPO.load(run.final_model_file, device="cpu")
         made = dataclasses.replace(run, command=invocation(),
                                    date=datetime.date.today().isoformat())
-        added = deployment_rows(made, model, data[run.dataset], walls[run.key]) if deploy \
-            else []
+        oppo, trajectories = model(run.final_model_file), data(run.dataset)
+        added = deployment_rows(made, oppo, trajectories, walls[run.key]) if deploy else []
         if extremes:
-            added += extreme_rows(made, model, data[run.dataset], walls[run.key], extremes)
+            added += extreme_rows(made, oppo, trajectories, walls[run.key], extremes)
         append_results(added, args.results)
         print(f"{run.method} {run.dataset} seed {run.seed} {run.variant}: " + ", ".join(
             describe(r) for r in added), flush=True)
@@ -811,13 +814,10 @@ def command_deploy(args: argparse.Namespace) -> None:
         made = dataclasses.replace(run, command=invocation(),
                                    date=datetime.date.today().isoformat())
         if run.method == "iql+rpsi":
-            row = reward_prefs_row(made, resolve_dataset_id(f"minari:{run.dataset}"),
-                                   walls[run.key])
+            row = reward_prefs_row(made, data(run.dataset), walls[run.key])
         else:
-            if run.dataset not in data:
-                data[run.dataset] = as_trajectory_dataset(f"minari:{run.dataset}")
-            model = OPPO.load(run.final_model_file, device="cpu")
-            row = prefs_row(made, model, data[run.dataset], walls[run.key])
+            row = prefs_row(made, model(run.final_model_file), data(run.dataset),
+                            walls[run.key])
         append_results([row], args.results)
         print(f"{run.method} {run.dataset} seed {run.seed} {run.variant}: {describe(row)}",
               flush=True)

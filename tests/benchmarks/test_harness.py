@@ -325,17 +325,15 @@ def test_every_run_on_a_dataset_is_scored_on_the_same_fresh_pairs(tmp_path, monk
 
 def test_the_two_step_baseline_is_scored_by_its_reward_model_on_the_same_pairs(
         tmp_path, monkeypatch, dataset):
-    import oppo_sb.minari_io
     from oppo_sb.reward import RewardModel
 
     monkeypatch.setattr(harness, "RUNS", tmp_path / "runs")
-    monkeypatch.setattr(oppo_sb.minari_io, "as_trajectory_dataset", lambda spec: dataset)
     spec = harness.RunSpec.of({**_row("iql+rpsi", 0, 0.0), "segment_len": 5})
     labels = harness.preferences_for(spec, dataset)
     model = RewardModel.for_dataset(dataset, hidden=(32,), seed=0, device="cpu")
     model.fit(dataset, labels, steps=200, batch_size=32, learning_rate=1e-3)
     model.save(harness.reward_model_file(spec))
-    row = harness.reward_prefs_row(spec, "test/toy-v0", 1.0)
+    row = harness.reward_prefs_row(spec, dataset, 1.0)
     fresh = harness.fresh_pairs(spec, dataset)
     assert (row["method"], row["of"], row["pairs"]) == ("prefs", "iql+rpsi", len(fresh))
     assert row["accuracy"] == model.accuracy(dataset, fresh)
@@ -358,7 +356,12 @@ def test_deploy_adds_the_deployment_rows_of_saved_runs(tmp_path, monkeypatch, tr
     trained.save(harness.RunSpec.of(old).final_model_file)
     results = tmp_path / "r.jsonl"
     harness.append_results([old, other, missing], results)
+    from oppo_sb import OPPO
+
+    loads, load = [], OPPO.load
+    monkeypatch.setattr(OPPO, "load", lambda path, **kw: loads.append(path) or load(path, **kw))
     harness.command_deploy(argparse.Namespace(threads=1, results=results))
+    assert len(loads) == 1  # one read serves the deployment rows and the prefs row
     rows = harness.load_results(results)
     assert [r["method"] for r in rows] == [
         "oppo", "bc", "oppo", "oppo@z*-rescaled", "oppo@z-nearest", "oppo@z_high",
