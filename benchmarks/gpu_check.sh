@@ -7,20 +7,27 @@
 #
 #   bash benchmarks/gpu_check.sh                  # with the project installed
 #   MINARI_DATASETS_PATH=data STEPS=100000 bash benchmarks/gpu_check.sh
+#   MINARI_DATASETS_PATH=.gpu-data bash benchmarks/gpu_check.sh   # after gpu_prepare.sh
 #
 # Where the project cannot be installed (a GPU image with its own Python and torch), the
 # script runs it from the source tree; missing dependencies can come as wheels in .whl/
-# (gymnasium, stable-baselines3, minari, mujoco and theirs), which it installs into a
-# temporary folder. Without a hopper dataset it builds a small one (--medium-steps 20000).
-# Writes its log and results to ${OUT:-benchmarks/gpu_out}.
+# (gymnasium, stable-baselines3, minari, mujoco and theirs; benchmarks/gpu_prepare.sh
+# gathers them and a copy of the hopper data), which it installs into a temporary folder.
+# Without a hopper dataset it builds a small one (--medium-steps 20000). Writes its log and
+# results to ${OUT:-benchmarks/gpu_out}. To check the script itself on a CPU in a few minutes:
+#   DEVICE=cpu STEPS=20 LABELS=200 THROUGHPUT="--preset cpu --train-steps 2 --rounds 1" \
+#       bash benchmarks/gpu_check.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-benchmarks/gpu_out}
 steps=${STEPS:-100000}
+labels=${LABELS:-50000}
+device=${DEVICE:-cuda}
+throughput=${THROUGHPUT:---train-steps 50 --rounds 3}
 mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 
-if ! python -c "import oppo_sb.envs, stable_baselines3, minari, mujoco" 2>/dev/null; then
+if ! python -P -c "import oppo_sb.envs, stable_baselines3, minari, mujoco" 2>/dev/null; then
     site=$(mktemp -d)
     if [ -d .whl ]; then
         python -m pip install -q --no-index --no-deps --no-compile --target "$site" .whl/*.whl
@@ -31,16 +38,27 @@ if ! python -c "import oppo_sb.envs, stable_baselines3, minari, mujoco" 2>/dev/n
     cp -r cli "$site/oppo_sb/cli"
     export PYTHONPATH="$site${PYTHONPATH:+:$PYTHONPATH}"
 fi
-python -c "import torch; assert torch.cuda.is_available(), 'no CUDA GPU'; \
-print(torch.__version__, torch.cuda.get_device_name(0))" | tee "$out/device.txt"
+python -P - "$device" <<'EOF' | tee "$out/device.txt"
+import sys
+sys.path.insert(0, "benchmarks")
+import torch
+from harness import machine
+if sys.argv[1] == "cuda" and not torch.cuda.is_available():
+    sys.exit(f"no CUDA GPU visible to torch {torch.__version__}")
+print(f"torch {torch.__version__} on {machine(sys.argv[1])}")
+EOF
 
-python benchmarks/throughput.py --device cuda --train-steps 50 --rounds 3 \
+# shellcheck disable=SC2086  # $throughput is a list of options
+python benchmarks/throughput.py --device "$device" $throughput \
     2>&1 | tee "$out/throughput.txt"
 
-oppo() { python -c "from oppo_sb.cli.main import main; main()" "$@"; }
+# -P: the package from its install (or the copy above), never the source folder beside it,
+# which lacks oppo_sb.cli and oppo_sb.envs
+oppo() { python -P -c "from oppo_sb.cli.main import main; main()" "$@"; }
 dataset=""
-for name in hopper-medium-replay hopper-medium; do
-    if oppo datasets list 2>/dev/null | grep -q "oppo-sb/hopper/${name#hopper-}-v0"; then
+for name in hopper-medium-replay hopper-medium; do  # (the list's table cuts long ids)
+    if python -P -c "import sys; from oppo_sb.minari_io import local_ids; \
+sys.exit(sys.argv[1] not in local_ids())" "oppo-sb/hopper/${name#hopper-}-v0"; then
         dataset=$name
         break
     fi
@@ -50,7 +68,7 @@ if [ -z "$dataset" ]; then
     dataset=hopper-medium-replay
 fi
 start=$(date +%s)
-oppo train --dataset "minari:$dataset" --queries 50000 --steps "$steps" --device cuda \
+oppo train --dataset "minari:$dataset" --queries "$labels" --steps "$steps" --device "$device" \
     --precision auto --eval-episodes 10 -o "$out/oppo-$dataset.zip" 2>&1 \
     | grep -v "━" | tee "$out/train.txt"
 elapsed=$(( $(date +%s) - start ))
