@@ -713,6 +713,10 @@ def datasets_demos(
     seed: int = typer.Option(0, help="Seed of the object placements and the noise."),
     dataset_id: str = typer.Option(None, "--id", help="Minari id (default: "
                                    "oppo-sb/<task>/<proficiency>-v0)."),
+    checkpoint: Path = typer.Option(None, help="Save progress to this file every 10 "
+                                    "demonstrations; a rerun with the same file carries on "
+                                    "(same data as one run). Deleted once the dataset is "
+                                    "written."),
 ) -> None:
     """Record scripted Lift / Can demonstrations as a Minari dataset (needs robosuite)."""
     from oppo_sb.envs.demos import record_demos
@@ -720,7 +724,7 @@ def datasets_demos(
     if task not in ("Lift", "Can"):
         raise OPPOError(f"unknown manipulation task {task!r}; choose Lift or Can")
     _check_counts(("--episodes", episodes, 1), ("--seed", seed, 0))
-    dataset, summary = record_demos(task, episodes, proficiency, seed, dataset_id)
+    dataset, summary = record_demos(task, episodes, proficiency, seed, dataset_id, checkpoint)
     returns = [float(e.rewards.sum()) for e in dataset.iterate_episodes()]
     success = summary["success"]
     console.print(f"built {dataset.id}: {dataset.total_episodes} episodes, "

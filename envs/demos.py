@@ -10,11 +10,18 @@ standard deviation of Gaussian noise added to every action:
   several operators of mixed skill); each episode records its operator in ``skills``.
 
 An episode ends 10 steps after the first success or at the horizon.
+
+A long recording (Can's 200 mixed demonstrations take about an hour of a core) can keep a
+checkpoint: every ``checkpoint_every`` episodes the finished ones and the noise stream's
+state go to one ``.npz`` file (no pickle), and a rerun with the same file carries on, with
+the same data as one uninterrupted run.
 """
 
 from __future__ import annotations
 
+import io
 import json
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -76,22 +83,27 @@ class Waypoints:
 
 
 def scripted_demos(task: str, episodes: int, proficiency: str = "proficient", seed: int = 0,
-                   env: Any = None) -> dict[str, list[Any]]:
+                   env: Any = None, checkpoint: str | Path | None = None,
+                   checkpoint_every: int = 10) -> dict[str, list[Any]]:
     """Roll out the demonstrator. Returns Minari-style per-episode lists ``observations``
     (T+1, S), ``actions`` (T, 7), ``rewards`` (T,), plus ``success`` and ``skills`` (the
-    operator's noise)."""
+    operator's noise). With ``checkpoint``, resumes from that file where it exists and saves
+    to it every ``checkpoint_every`` episodes."""
     import gymnasium as gym
 
     if proficiency not in PROFICIENCY:
         raise OPPOError(f"unknown proficiency {proficiency!r}; choose "
                         f"{' or '.join(PROFICIENCY)}")
-    if env is None:
-        env = gym.make(f"oppo_sb/{task}-v0")
     rng = np.random.default_rng(seed)
     operators = PROFICIENCY[proficiency]
     out: dict[str, list[Any]] = {"observations": [], "actions": [], "rewards": [],
                                  "success": [], "skills": []}
-    for k in range(episodes):
+    recipe = {"task": task, "proficiency": proficiency, "seed": seed}
+    if checkpoint is not None and Path(checkpoint).exists():  # before building the robot
+        out = _resume(Path(checkpoint), recipe, rng)
+    if env is None:
+        env = gym.make(f"oppo_sb/{task}-v0")
+    for k in range(len(out["actions"]), episodes):
         noise = operators[k % len(operators)]
         obs, _ = env.reset(seed=seed * 100_003 + k)
         script = Waypoints(task, env)
@@ -114,14 +126,53 @@ def scripted_demos(task: str, episodes: int, proficiency: str = "proficient", se
         out["rewards"].append(np.asarray(rewards))
         out["success"].append(first_success is not None)
         out["skills"].append(noise)
-    return out
+        if checkpoint is not None and ((k + 1) % checkpoint_every == 0 or k + 1 == episodes):
+            _save_checkpoint(Path(checkpoint), recipe, out, rng)
+    return {key: value[:episodes] for key, value in out.items()}
+
+
+def _save_checkpoint(path: Path, recipe: dict[str, Any], out: dict[str, list[Any]],
+                     rng: np.random.Generator) -> None:
+    from oppo_sb.save_util import atomic_bytes
+
+    meta = {**recipe, "success": out["success"], "skills": out["skills"],
+            "rng": rng.bit_generator.state}
+    arrays = {f"{key}_{i}": value for key in ("observations", "actions", "rewards")
+              for i, value in enumerate(out[key])}
+    buffer = io.BytesIO()
+    np.savez(buffer, meta=np.array(json.dumps(meta)), **arrays)
+    atomic_bytes(path, buffer.getvalue())
+
+
+def _resume(path: Path, recipe: dict[str, Any], rng: np.random.Generator
+            ) -> dict[str, list[Any]]:
+    """The episodes saved in ``path`` (made by the same recipe), with ``rng`` set to the
+    noise stream's state after them."""
+    try:
+        with np.load(path, allow_pickle=False) as saved:
+            meta = json.loads(str(saved["meta"]))
+            count = len(meta["success"])
+            out = {key: [saved[f"{key}_{i}"] for i in range(count)]
+                   for key in ("observations", "actions", "rewards")}
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise OPPOError(f"cannot resume from {path}: not a demonstration checkpoint "
+                        f"({type(exc).__name__}); delete it to start afresh") from None
+    made = {key: meta.get(key) for key in recipe}
+    if made != recipe:
+        raise OPPOError(f"{path} holds demonstrations of {made}, not {recipe}; pass the "
+                        "same task, proficiency and seed, or another checkpoint file")
+    rng.bit_generator.state = meta["rng"]
+    return {**out, "success": meta["success"], "skills": meta["skills"]}
 
 
 def record_demos(task: str, episodes: int, proficiency: str = "proficient", seed: int = 0,
-                 dataset_id: str | None = None) -> tuple[Any, dict[str, Any]]:
+                 dataset_id: str | None = None, checkpoint: str | Path | None = None
+                 ) -> tuple[Any, dict[str, Any]]:
     """Collect :func:`scripted_demos` and write them as Minari dataset ``dataset_id``
     (default ``oppo-sb/<task>/<proficiency>-v0``). Returns the dataset and a summary (each
-    episode's success and operator noise), which the dataset's description also holds."""
+    episode's success and operator noise), which the dataset's description also holds.
+    ``checkpoint``: resume from / save progress to that file; deleted once the dataset is
+    written."""
     import gymnasium as gym
 
     from oppo_sb.minari_io import check_new_id, write_minari
@@ -129,7 +180,7 @@ def record_demos(task: str, episodes: int, proficiency: str = "proficient", seed
     dataset_id = dataset_id or f"oppo-sb/{task.lower()}/{proficiency}-v0"
     check_new_id(dataset_id)  # before minutes of simulation, not after
     env = gym.make(f"oppo_sb/{task}-v0")
-    demos = scripted_demos(task, episodes, proficiency, seed, env=env)
+    demos = scripted_demos(task, episodes, proficiency, seed, env=env, checkpoint=checkpoint)
     summary = {"proficiency": proficiency, "seed": seed,
                "success": [bool(x) for x in demos["success"]],
                "operator_noise": [float(x) for x in demos["skills"]]}
@@ -138,4 +189,6 @@ def record_demos(task: str, episodes: int, proficiency: str = "proficient", seed
                            algorithm_name="scripted waypoint demonstrator", author="oppo-sb",
                            description=f"Scripted {task} demonstrations (oppo_sb.envs.demos): "
                                        f"{json.dumps(summary)}")
+    if checkpoint is not None:
+        Path(checkpoint).unlink(missing_ok=True)
     return dataset, summary

@@ -79,7 +79,7 @@ class ManipulationEnv(gym.Env[np.ndarray, np.ndarray]):
                                has_offscreen_renderer=False, use_camera_obs=False,
                                use_object_obs=True, reward_shaping=True, reward_scale=1.0,
                                control_freq=control_freq, horizon=horizon, ignore_done=True,
-                               hard_reset=False)
+                               hard_reset=False, seed=0)  # the same first placement always
         low, high = self._env.action_spec
         self._low, self._high = low, high
         self.action_space = gym.spaces.Box(low.astype(np.float32), high.astype(np.float32))

@@ -78,14 +78,17 @@ def test_scripted_lift_demos_depend_on_proficiency():
 
 
 @needs_robosuite
-def test_scripted_can_demo_succeeds_and_records(minari_store):
+def test_scripted_can_demo_succeeds_and_records(minari_store, tmp_path):
     from typer.testing import CliRunner
 
     from oppo_sb.cli.main import app
 
-    out = CliRunner().invoke(app, ["datasets", "demos", "Can", "--episodes", "1"])
+    checkpoint = tmp_path / "can.npz"
+    out = CliRunner().invoke(app, ["datasets", "demos", "Can", "--episodes", "1",
+                                   "--checkpoint", str(checkpoint)])
     assert out.exit_code == 0, out.output
     assert "oppo-sb/can/proficient-v0: 1 episodes" in out.output and "success 100%" in out.output
+    assert not checkpoint.exists()  # the dataset is written: nothing left to resume
 
 
 @needs_robosuite
@@ -118,3 +121,32 @@ def test_demos_refuse_an_existing_id_before_simulating(minari_store, monkeypatch
     monkeypatch.setattr(gym, "make", lambda *a, **k: pytest.fail("simulated anyway"))
     with pytest.raises(OPPOError, match="already exists locally"):
         record_demos("Lift", 5, dataset_id="oppo-sb/lift/taken-v0")
+
+
+@needs_robosuite
+def test_an_interrupted_recording_resumes_with_the_same_data(tmp_path):
+    from oppo_sb.envs.demos import scripted_demos
+
+    straight = scripted_demos("Lift", 2, seed=1)
+    checkpoint = tmp_path / "lift.npz"
+    scripted_demos("Lift", 1, seed=1, checkpoint=checkpoint, checkpoint_every=1)
+    resumed = scripted_demos("Lift", 2, seed=1, checkpoint=checkpoint)  # a new robot
+    assert resumed["success"] == straight["success"] and len(resumed["actions"]) == 2
+    for key in ("observations", "actions", "rewards"):  # the noise stream carried on
+        assert all(np.array_equal(a, b) for a, b in zip(resumed[key], straight[key],
+                                                         strict=True))
+
+
+def test_a_checkpoint_of_another_recording_or_a_broken_one_is_refused(tmp_path, monkeypatch):
+    from oppo_sb.envs import demos
+
+    monkeypatch.setattr(gym, "make", lambda *a, **k: pytest.fail("built a robot anyway"))
+    checkpoint = tmp_path / "can.npz"
+    empty = {k: [] for k in ("observations", "actions", "rewards", "success", "skills")}
+    demos._save_checkpoint(checkpoint, {"task": "Can", "proficiency": "mixed", "seed": 0},
+                           empty, np.random.default_rng(0))
+    with pytest.raises(OPPOError, match="holds demonstrations of .*'Can'.*pass the same"):
+        demos.scripted_demos("Lift", 5, "mixed", seed=0, checkpoint=checkpoint)
+    checkpoint.write_bytes(b"not an npz")
+    with pytest.raises(OPPOError, match="not a demonstration checkpoint.*delete it"):
+        demos.scripted_demos("Can", 5, "mixed", seed=0, checkpoint=checkpoint)
