@@ -11,7 +11,7 @@ standard deviation of Gaussian noise added to every action:
 
 An episode ends 10 steps after the first success or at the horizon.
 
-A long recording (Can's 200 mixed demonstrations take about an hour of a core) can keep a
+A long recording (Can's 200 mixed demonstrations take over half an hour of a core) can keep a
 checkpoint: every ``checkpoint_every`` episodes the finished ones and the noise stream's
 state go to one ``.npz`` file (no pickle), and a rerun with the same file carries on, with
 the same data as one uninterrupted run.
