@@ -500,7 +500,12 @@ def train_resumably(spec: RunSpec, data: Any, prefs: Any, config: Any,
 
 
 def job_d3rlpy(spec: RunSpec) -> list[dict[str, Any]]:
-    from oppo_sb.minari_io import load_minari, minari_ref_scores, resolve_dataset_id
+    from oppo_sb.minari_io import (
+        as_trajectory_dataset,
+        load_minari,
+        minari_ref_scores,
+        resolve_dataset_id,
+    )
 
     if not D3RLPY_PYTHON.exists():
         raise SystemExit("d3rlpy's environment is missing; create it with "
@@ -516,8 +521,6 @@ def job_d3rlpy(spec: RunSpec) -> list[dict[str, Any]]:
     started = time.perf_counter()
     labelled = None  # the source data as trajectories, read once for IQL+r_psi
     if spec.method == "iql+rpsi":
-        from oppo_sb.minari_io import as_trajectory_dataset
-
         labelled = as_trajectory_dataset(f"minari:{dataset_id}")
         dataset_id, extra = relabelled(spec, dataset_id, labelled)
     algo = spec.method.split("+")[0]

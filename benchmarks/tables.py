@@ -106,7 +106,7 @@ def commands(rows: Iterable[dict[str, Any]]) -> list[str]:
 ORDERING_TITLE = "(i) Do the learned preferences order pairs no run trained on?"
 
 
-def ordering_table(ordered: list[dict[str, Any]]) -> tuple[list[str], list[list[str]]]:
+def ordering_table(ordered: Sequence[dict[str, Any]]) -> tuple[list[str], list[list[str]]]:
     """Header and body of table (i) from the ``prefs`` rows: per dataset, method, labels and
     variant, the share of fresh pairs and of the run's own labels it orders."""
     keys = sorted({(r["dataset"], r["of"], r["labels"], r["variant"]) for r in ordered},
@@ -131,7 +131,7 @@ def ordering_table(ordered: list[dict[str, Any]]) -> tuple[list[str], list[list[
              "norm of z* / mean norm of z", "seeds"], body)
 
 
-def ordering_note(ordered: list[dict[str, Any]]) -> str:
+def ordering_note(ordered: Sequence[dict[str, Any]]) -> str:
     pairs = sorted({r["pairs"] for r in ordered})
     return (f"Share of {'/'.join(map(str, pairs))} fresh scripted pairs (the same pairs for "
             "every run on a dataset, drawn with a seed no run trains on) whose preferred "
@@ -292,8 +292,8 @@ def manipulation_section(rows: list[dict[str, Any]],
                          "episodes", "return"], body))
     out.extend(["", "Produced by:", "", *commands(rows), ""])
     if ordered:
-        out.extend([f"### {ORDERING_TITLE}", "", ordering_note(list(ordered)), "",
-                    *markdown(*ordering_table(list(ordered))), "",
+        out.extend([f"### {ORDERING_TITLE}", "", ordering_note(ordered), "",
+                    *markdown(*ordering_table(ordered)), "",
                     "Produced by:", "", *commands(ordered), ""])
     return out
 
