@@ -87,8 +87,10 @@ def scripted_demos(task: str, episodes: int, proficiency: str = "proficient", se
                    checkpoint_every: int = 10) -> dict[str, list[Any]]:
     """Roll out the demonstrator. Returns Minari-style per-episode lists ``observations``
     (T+1, S), ``actions`` (T, 7), ``rewards`` (T,), plus ``success`` and ``skills`` (the
-    operator's noise). With ``checkpoint``, resumes from that file where it exists and saves
-    to it every ``checkpoint_every`` episodes."""
+    operator's noise). ``env``: the environment, or a function that makes it (called once
+    the checkpoint has been read, so a bad one fails before the robot is built). With
+    ``checkpoint``, resumes from that file where it exists and saves to it every
+    ``checkpoint_every`` episodes."""
     import gymnasium as gym
 
     if proficiency not in PROFICIENCY:
@@ -103,6 +105,8 @@ def scripted_demos(task: str, episodes: int, proficiency: str = "proficient", se
         out = _resume(Path(checkpoint), recipe, rng)
     if env is None:
         env = gym.make(f"oppo_sb/{task}-v0")
+    elif not isinstance(env, gym.Env) and callable(env):
+        env = env()
     for k in range(len(out["actions"]), episodes):
         noise = operators[k % len(operators)]
         obs, _ = env.reset(seed=seed * 100_003 + k)
@@ -179,8 +183,15 @@ def record_demos(task: str, episodes: int, proficiency: str = "proficient", seed
 
     dataset_id = dataset_id or f"oppo-sb/{task.lower()}/{proficiency}-v0"
     check_new_id(dataset_id)  # before minutes of simulation, not after
-    env = gym.make(f"oppo_sb/{task}-v0")
-    demos = scripted_demos(task, episodes, proficiency, seed, env=env, checkpoint=checkpoint)
+    made: list[Any] = []
+
+    def make_env() -> Any:  # built after scripted_demos has read the checkpoint
+        made.append(gym.make(f"oppo_sb/{task}-v0"))
+        return made[0]
+
+    demos = scripted_demos(task, episodes, proficiency, seed, env=make_env,
+                           checkpoint=checkpoint)
+    env = made[0] if made else make_env()
     summary = {"proficiency": proficiency, "seed": seed,
                "success": [bool(x) for x in demos["success"]],
                "operator_noise": [float(x) for x in demos["skills"]]}

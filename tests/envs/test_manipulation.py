@@ -137,7 +137,8 @@ def test_an_interrupted_recording_resumes_with_the_same_data(tmp_path):
                                                          strict=True))
 
 
-def test_a_checkpoint_of_another_recording_or_a_broken_one_is_refused(tmp_path, monkeypatch):
+def test_a_checkpoint_of_another_recording_or_a_broken_one_is_refused(tmp_path, monkeypatch,
+                                                                     minari_store):
     from oppo_sb.envs import demos
 
     monkeypatch.setattr(gym, "make", lambda *a, **k: pytest.fail("built a robot anyway"))
@@ -150,3 +151,5 @@ def test_a_checkpoint_of_another_recording_or_a_broken_one_is_refused(tmp_path, 
     checkpoint.write_bytes(b"not an npz")
     with pytest.raises(OPPOError, match="not a demonstration checkpoint.*delete it"):
         demos.scripted_demos("Can", 5, "mixed", seed=0, checkpoint=checkpoint)
+    with pytest.raises(OPPOError, match="not a demonstration checkpoint.*delete it"):
+        demos.record_demos("Can", 5, "mixed", seed=0, checkpoint=checkpoint)
