@@ -185,13 +185,13 @@ def record_demos(task: str, episodes: int, proficiency: str = "proficient", seed
     check_new_id(dataset_id)  # before minutes of simulation, not after
     made: list[Any] = []
 
-    def make_env() -> Any:  # built after scripted_demos has read the checkpoint
+    def make_env() -> Any:  # scripted_demos calls it once, after reading the checkpoint
         made.append(gym.make(f"oppo_sb/{task}-v0"))
         return made[0]
 
     demos = scripted_demos(task, episodes, proficiency, seed, env=make_env,
                            checkpoint=checkpoint)
-    env = made[0] if made else make_env()
+    (env,) = made
     summary = {"proficiency": proficiency, "seed": seed,
                "success": [bool(x) for x in demos["success"]],
                "operator_noise": [float(x) for x in demos["skills"]]}
