@@ -21,7 +21,11 @@ class OPPOConfig:
     except ``alpha``: the appendix says 0.5, the public reference code 0.1, and 0.1 scored
     as well on locally built hopper-medium and better on hopper-medium-replay, on two builds
     of each (``benchmarks/RESULTS.md`` table e, ``benchmarks/RESULTS-xeon.md``; elsewhere
-    level, except walker2d-medium, where 0.5 led). The code's ``z_dim=8`` did not beat 16.
+    level, except walker2d-medium, where 0.5 led at 2,000 steps). At 10,000 steps on
+    walker2d-medium, three seeds each, 0.05, 0.1 and 0.5 are not told apart (the seed
+    spreads of ``RESULTS-xeon.md``'s table e overlap, 0.5 highest on the mean); the
+    30,000-step comparison on hopper-medium-replay has one or two seeds per value so far.
+    The code's ``z_dim=8`` did not beat 16.
     Setting ``alpha=0`` gives the paper's "OPPO-a" ablation: the encoder gets no preference
     gradient, while ``z*`` is still learned by its own optimiser.
     """
