@@ -197,8 +197,10 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str,
         block("(d) Number of labels", ["dataset", *(f"{n} labels" for n in counts)],
               [[d, *(cell(select(oppo, dataset=d, labels=n)) for n in counts)]
                for d in datasets], oppo)
-    variants = ["", *sorted({r["variant"] for r in rows if r["variant"]})]
+    # The columns are the variants of the runs the cells read: a baseline's or another label
+    # count's variant (IQL+r_psi on horizon-200 labels) would only add a column of dashes.
     tuned = [r for r in rows if r["method"] == "oppo" and r["labels"] == DEFAULT_LABELS]
+    variants = ["", *sorted({r["variant"] for r in tuned if r["variant"]})]
     if len(variants) > 1:
         block("(e) Hyperparameters: the appendix (the dataset's YAML: alpha 0.5, z_dim 16; "
               "halfcheetah z_dim 8 from 2026-12-16, 16 before) against the public code's values",

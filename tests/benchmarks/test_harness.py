@@ -176,6 +176,17 @@ def test_a_budget_without_ablations_leaves_their_tables_out(tmp_path):
         assert title not in long
 
 
+def test_the_hyperparameter_table_has_a_column_only_for_the_runs_it_compares(tmp_path):
+    rows = [_row("oppo", 0, 50.0), _row("oppo", 0, 55.0, variant="z_dim=8"),
+            _row("iql+rpsi", 0, 40.0, variant="margin=2.0"),
+            _row("oppo", 0, 30.0, labels=500, variant="beta=0.5")]
+    out = tmp_path / "RESULTS.md"
+    tables.write_tables(rows, out)
+    text = out.read_text()
+    assert "| dataset | appendix (YAML) | z_dim=8 |\n" in text
+    assert "| hopper-medium | 50.0 (n=1) | 55.0 (n=1) |\n" in text
+
+
 @pytest.mark.parametrize("bad", ["ppo"])
 def test_unknown_method_is_refused(bad, tmp_path, monkeypatch):
     monkeypatch.setattr(sys, "argv", ["harness.py", "run", "--methods", bad, "--results",
