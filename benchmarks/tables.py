@@ -76,6 +76,17 @@ def _other_horizon(row: dict[str, Any]) -> int | None:
     return horizon if horizon and horizon != row.get("segment_len") else None
 
 
+def config_part(variant: str) -> str:
+    """A shown variant without its ``horizon=H`` (which :func:`shown_variant` added)."""
+    return ",".join(v for v in variant.split(",") if v and not v.startswith("horizon="))
+
+
+def teacher(row: dict[str, Any]) -> int:
+    """How many steps from a segment's start the row's labels scored (rows older than the
+    ``segment_len`` field were labelled with the harness's 20-step segments)."""
+    return _other_horizon(row) or row.get("segment_len", 20)
+
+
 def cell(rows: Sequence[dict[str, Any]]) -> str:
     scores = [r["normalized"] for r in rows if r.get("normalized") is not None]
     if not scores:
@@ -169,6 +180,31 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str,
              for d in datasets if d in PUBLISHED],
           used, f"{DEFAULT_LABELS} scripted labels; IQL+r_psi runs IQL on the dataset "
           "relabelled by a Bradley-Terry reward model fitted to the same labels.")
+    used = [r for r in rows if r["method"] in ("oppo", "iql+rpsi")
+            and (r["labels"] != DEFAULT_LABELS or _other_horizon(r))]
+    if used:
+        labelled = {(r["dataset"], r["labels"], teacher(r), config_part(r["variant"]))
+                    for r in used if r["method"] == "oppo"}
+        # A label set only IQL+r_psi ran gets a row of its own; otherwise it shares OPPO's.
+        label_keys = sorted(labelled | {(r["dataset"], r["labels"], teacher(r), "") for r in used
+                                  if not any(k[:3] == (r["dataset"], r["labels"], teacher(r))
+                                             for k in labelled)})
+
+        def same_labels(d: str, n: int, h: int, method: str) -> list[dict[str, Any]]:
+            return [r for r in select(used, dataset=d, labels=n, method=method)
+                    if teacher(r) == h]
+
+        block("(a') OPPO against the two-step pipeline on other label sets",
+              ["dataset", "labels", "teacher's horizon", "OPPO's variant", "OPPO",
+               "IQL+r_psi"],
+              [[d, str(n), str(h), v or "-",
+                cell([r for r in same_labels(d, n, h, "oppo")
+                      if config_part(r["variant"]) == v]),
+                cell(same_labels(d, n, h, "iql+rpsi"))] for d, n, h, v in label_keys],
+              used, "Both methods on the same scripted labels, other than table (a)'s "
+              f"{DEFAULT_LABELS} scored by each segment's own return: the teacher's horizon is "
+              "how many steps from a segment's start its score sums (the public code's "
+              "teacher: 200).")
     contexts = ("", "@z_high", "@z_low", "@z_high_traj", "@z_low_traj")
     used = [r for r in rows if r["method"] in {"oppo" + c for c in contexts}]
     keys = sorted({(r["dataset"], r["labels"], r["variant"]) for r in used
@@ -383,9 +419,6 @@ def reproduce(rows: Sequence[dict[str, Any]], results: str = "") -> str:
     labels = sorted({r["labels"] for r in rows})
     if labels != [DEFAULT_LABELS]:
         parts.append("--labels " + ",".join(map(str, labels)))
-    def config_part(variant: str) -> str:
-        return ",".join(v for v in variant.split(",") if v and not v.startswith("horizon="))
-
     parts += [f"--variant {v}" for v in sorted({config_part(r["variant"]) for r in rows}) if v]
     horizons = sorted({h for r in rows if (h := _other_horizon(r))})
     if horizons:

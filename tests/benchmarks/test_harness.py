@@ -187,6 +187,24 @@ def test_the_hyperparameter_table_has_a_column_only_for_the_runs_it_compares(tmp
     assert "| hopper-medium | 50.0 (n=1) | 55.0 (n=1) |\n" in text
 
 
+def test_other_label_sets_compare_oppo_and_the_two_step_pipeline_on_the_same_labels(
+        tmp_path):
+    def labelled(method, score, horizon, variant=""):
+        return {**_row(method, 0, score, labels=50000, variant=variant), "horizon": horizon,
+                "segment_len": 20}
+
+    rows = [_row("oppo", 0, 50.0), _row("iql+rpsi", 0, 45.0),
+            labelled("oppo", 30.0, 200, "alpha=0.05"), labelled("iql+rpsi", 32.0, 200),
+            labelled("oppo", 21.0, 20, "alpha=0.05"), labelled("iql+rpsi", 25.0, 500)]
+    out = tmp_path / "RESULTS.md"
+    tables.write_tables(rows, out)
+    text = out.read_text()
+    assert "| hopper-medium | 50000 | 20 | alpha=0.05 | 21.0 (n=1) | - |\n" in text
+    assert "| hopper-medium | 50000 | 200 | alpha=0.05 | 30.0 (n=1) | 32.0 (n=1) |\n" in text
+    assert "| hopper-medium | 50000 | 500 | - | - | 25.0 (n=1) |\n" in text
+    assert "| hopper-medium | 1000 |" not in text.split("(a')")[1].split("### (b)")[0]
+
+
 @pytest.mark.parametrize("bad", ["ppo"])
 def test_unknown_method_is_refused(bad, tmp_path, monkeypatch):
     monkeypatch.setattr(sys, "argv", ["harness.py", "run", "--methods", bad, "--results",
