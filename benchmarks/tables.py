@@ -205,18 +205,18 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str,
               f"{DEFAULT_LABELS} scored by each segment's own return: the teacher's horizon is "
               "how many steps from a segment's start its score sums (the public code's "
               "teacher: 200).")
-    contexts = ("", "@z_high", "@z_low", "@z_high_traj", "@z_low_traj")
-    used = [r for r in rows if r["method"] in {"oppo" + c for c in contexts}]
-    keys = sorted({(r["dataset"], r["labels"], r["variant"]) for r in used
-                   if r["method"] != "oppo" and r["method"].startswith("oppo@z_")})
+    extremes = ("", "@z_high", "@z_low", "@z_high_traj", "@z_low_traj")
+    used = [r for r in rows if r["method"] in {"oppo" + c for c in extremes}]
+    extreme_keys = sorted({(r["dataset"], r["labels"], r["variant"]) for r in used
+                           if r["method"] != "oppo" and r["method"].startswith("oppo@z_")})
     block("(b) The policy under z*, z_high and z_low: the best and worst segment, and the best "
           "and worst trajectory",
           ["dataset", "labels", "variant", "z*", "z_high (segment)", "z_low (segment)",
            "z_high (trajectory)", "z_low (trajectory)"],
           [[d, str(n), v or "-", *(cell(select(used, dataset=d, labels=n, variant=v,
-                                                method="oppo" + c)) for c in contexts)]
-           for d, n, v in keys] or [["-"] * 8],
-          [r for r in used if (r["dataset"], r["labels"], r["variant"]) in keys],
+                                                method="oppo" + c)) for c in extremes)]
+           for d, n, v in extreme_keys] or [["-"] * 8],
+          [r for r in used if (r["dataset"], r["labels"], r["variant"]) in extreme_keys],
           "Segments are K steps (the policy's context length); a trajectory is a whole "
           "episode, read by the encoder in one pass (the paper's z_high / z_low).")
     used = [r for r in base if r["method"] in ("oppo", "oppo-a")]
