@@ -109,7 +109,7 @@ def _random_state() -> dict[str, Any]:
 
     kind, keys, pos, has_gauss, gauss = np.random.get_state()
     version, state, gauss_next = random.getstate()
-    return {"numpy": [kind, keys.tolist(), pos, has_gauss, gauss],
+    return {"numpy": [kind, np.asarray(keys).tolist(), pos, has_gauss, gauss],
             "torch": torch.get_rng_state().tolist(),
             "python": [version, list(state), gauss_next]}
 

@@ -637,7 +637,8 @@ def command_run(args: argparse.Namespace) -> None:
     stamps = {d: stamp for d, (stamp, _) in facts.items()}
     for dataset, stamp in stamps.items():
         check_same_data(rows, dataset, stamp, args.results)
-    specs, refused = [], {}  # refused: one line per method and dataset, in order
+    specs: list[RunSpec] = []
+    refused: dict[str, None] = {}  # one line per method and dataset, in order
     for dataset, method, labels, variant, seed in itertools.product(
             stamps, methods, [int(n) for n in args.labels.split(",")], args.variant or [""],
             [int(s) for s in args.seeds.split(",")]):
@@ -744,7 +745,7 @@ def launch(argv: list[str], env: dict[str, str]) -> list[dict[str, Any]]:
     if child.returncode != 0 or not lines:
         tail = child.stderr.strip().splitlines()[-3:] or [f"exit code {child.returncode}"]
         raise RunError(" | ".join(tail))
-    return json.loads(lines[-1])  # type: ignore[no-any-return]
+    return json.loads(lines[-1])
 
 
 def _die_with_parent() -> None:

@@ -39,8 +39,8 @@ def one_grid(scheduler: str, runs: int, seconds: float, folder: Path) -> float:
         return ([sys.executable, str(job), json.dumps(dataclasses.asdict(spec)), str(seconds)],
                 dict(os.environ))
 
-    harness.job_command = job_command  # type: ignore[assignment]
-    harness.data_stamp = lambda dataset: ({"episodes": 1, "steps": 1}, "Hopper-v5")  # type: ignore
+    harness.job_command = job_command
+    harness.data_stamp = lambda dataset: ({"episodes": 1, "steps": 1}, "Hopper-v5")
     args = argparse.Namespace(
         methods="bc", datasets="hopper-medium", labels="1000", variant=None,
         seeds=",".join(map(str, range(runs))), steps=1, preset="cpu", segment_len=20,

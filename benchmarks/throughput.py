@@ -30,7 +30,9 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from functools import partial
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -38,13 +40,13 @@ import torch
 import torch.nn.functional as F
 from torch.utils.flop_counter import FlopCounterMode
 
-from oppo_sb import OPPO, OPPOConfig, TrajectoryDataset, scripted_preferences
+from oppo_sb import OPPO, OPPOConfig, PreferenceSet, TrajectoryDataset, scripted_preferences
 from oppo_sb import nets as nets_module
 from oppo_sb import oppo as oppo_module
 from oppo_sb.device import native_bf16, resolve_device, resolve_precision
 
 OBS_DIM, ACT_DIM = 11, 3
-PRESETS = {"paper": {}, "cpu": {"embed_dim": 64, "n_layer": 2}}
+PRESETS: dict[str, dict[str, Any]] = {"paper": {}, "cpu": {"embed_dim": 64, "n_layer": 2}}
 
 
 @contextmanager
@@ -56,12 +58,15 @@ def baseline_mode(model: OPPO) -> Iterator[None]:
     def full_forward(*args: object) -> torch.Tensor:
         return policy_forward(*args)[:, -1]  # type: ignore[arg-type]
 
+    def plain_set_training(module: torch.nn.Module, training: bool) -> None:
+        module.train(training)
+
     plain = torch.optim.AdamW(optimizer.param_groups[0]["params"],
                               lr=optimizer.param_groups[0]["lr"],
                               weight_decay=optimizer.param_groups[0]["weight_decay"])
-    nets_module.dropout = lambda x, p, training: F.dropout(x, p, training)  # type: ignore
-    oppo_module._set_training = lambda module, training: module.train(training)
-    model.policy.act = full_forward  # type: ignore[method-assign]
+    nets_module.dropout = lambda x, p, training: F.dropout(x, p, training)
+    oppo_module._set_training = plain_set_training
+    model.policy.act = full_forward  # type: ignore[method-assign, assignment]
     model.optimizer = plain
     try:
         yield
@@ -257,8 +262,8 @@ def main() -> None:
 
     model = models[auto]
     for n_envs, reps in ((1, 300), (16, 100), (64, 40)):
-        fast, base = alternating(lambda n=n_envs, r=reps: acting_latency(model, n, r),
-                                 lambda n=n_envs, r=reps: _baseline_act(model, n, r),
+        fast, base = alternating(partial(acting_latency, model, n_envs, reps),
+                                 partial(_baseline_act, model, n_envs, reps),
                                  max(args.rounds // 2, 1))
         rows.append((f"predict ms, batch {n_envs} ({auto})", fast * 1e3, base * 1e3, "lower"))
 
@@ -275,8 +280,8 @@ def main() -> None:
     print("(ratio > 1 means oppo-sb is better)")
 
 
-def quality_row(config: OPPOConfig, dataset: TrajectoryDataset, prefs: object, device: str,
-                steps: int, emulated: bool) -> str:
+def quality_row(config: OPPOConfig, dataset: TrajectoryDataset, prefs: PreferenceSet,
+                device: str, steps: int, emulated: bool) -> str:
     """HIM loss (mean of the last 10% of steps) after ``steps`` steps in fp32 and in bf16,
     same seed, same batches, same dropout masks."""
     import oppo_sb.device
@@ -309,8 +314,8 @@ def compiled_rows(config: OPPOConfig, device: str, precision: str, rounds: int) 
         started = time.perf_counter()
         acting_latency(compiled, n_envs, 1)  # both graphs: a padded start, a full window
         compiling = time.perf_counter() - started
-        fast, base = alternating(lambda n=n_envs, r=reps: acting_latency(compiled, n, r),
-                                 lambda n=n_envs, r=reps: acting_latency(eager, n, r), rounds)
+        fast, base = alternating(partial(acting_latency, compiled, n_envs, reps),
+                                 partial(acting_latency, eager, n_envs, reps), rounds)
         print(f"{'batch ' + str(n_envs):<44}{fast * 1e3:>10.2f}{base * 1e3:>10.2f}"
               f"{base / fast:>7.2f}x{compiling:>13.0f}")
 
