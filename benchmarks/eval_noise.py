@@ -1,0 +1,49 @@
+"""How much of a results cell is evaluation noise? One saved OPPO model scored under z*, z*
+rescaled and the nearest dataset embedding (table g's contexts) on more episodes, from env
+seeds no benchmark row uses, beside the 10-episode figure the harness recorded.
+
+    python benchmarks/eval_noise.py --dataset hopper-medium-replay \\
+        --model "benchmarks/runs/hopper-medium-replay/oppo[alpha=0.05]-l50000-s0-h200-30000-cpu.zip"
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+
+from oppo_sb import OPPO
+from oppo_sb.analysis import deployment_contexts
+from oppo_sb.envs.evaluation import evaluate_returns
+from oppo_sb.minari_io import as_trajectory_dataset, normalized_score
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--dataset", required=True, help="a local Minari id or alias")
+    parser.add_argument("--model", required=True, help="a saved OPPO model file")
+    parser.add_argument("--episodes", type=int, default=50)
+    parser.add_argument("--seed", type=int, default=2000,
+                        help="first env seed (the harness evaluates on 1000-1009)")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+
+    data = as_trajectory_dataset(f"minari:{args.dataset}")
+    model = OPPO.load(args.model)
+    contexts = {"z*": model.context, **deployment_contexts(model, data)}
+    print(f"{args.dataset}, {args.model}: {args.episodes} episodes from env seed {args.seed}")
+    for name, z in contexts.items():
+        with model.using_context(z):
+            returns = evaluate_returns(model, data.env_spec.id, args.episodes, args.seed,
+                                       n_envs=args.episodes)
+        refs = data.ref_scores  # raw returns where the dataset names no reference scores
+        scores = returns if refs is None else np.array(
+            [normalized_score(float(r), refs) for r in returns], dtype=float)
+        print(f"{name:<12} {scores.mean():6.1f}  episode std {scores.std():5.1f}  "
+              f"standard error {scores.std(ddof=1) / np.sqrt(len(scores)):4.1f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
