@@ -12,10 +12,10 @@ import argparse
 
 import numpy as np
 import torch
+from harness import context_returns  # benchmarks/harness.py
 
 from oppo_sb import OPPO
 from oppo_sb.analysis import deployment_contexts
-from oppo_sb.envs.evaluation import evaluate_returns
 from oppo_sb.minari_io import as_trajectory_dataset, normalized_score
 
 
@@ -34,11 +34,9 @@ def main() -> None:
     model = OPPO.load(args.model)
     contexts = {"z*": model.context, **deployment_contexts(model, data)}
     print(f"{args.dataset}, {args.model}: {args.episodes} episodes from env seed {args.seed}")
-    for name, z in contexts.items():
-        with model.using_context(z):
-            returns = evaluate_returns(model, data.env_spec.id, args.episodes, args.seed,
-                                       n_envs=args.episodes)
-        refs = data.ref_scores  # raw returns where the dataset names no reference scores
+    refs = data.ref_scores  # raw returns where the dataset names no reference scores
+    for name, returns in context_returns(model, data.env_spec.id, contexts, args.episodes,
+                                         args.seed).items():
         scores = returns if refs is None else np.array(
             [normalized_score(float(r), refs) for r in returns], dtype=float)
         print(f"{name:<12} {scores.mean():6.1f}  episode std {scores.std():5.1f}  "

@@ -412,19 +412,24 @@ def job_oppo(spec: RunSpec) -> list[dict[str, Any]]:
     return rows
 
 
+def context_returns(model: Any, env_id: str, contexts: dict[str, Any],
+                    episodes: int = EVAL_EPISODES, seed: int = EVAL_SEED) -> dict[str, Any]:
+    """Each named context's returns: the policy deployed with it for ``episodes`` episodes
+    from env seed ``seed`` (one env per episode)."""
+    from oppo_sb.envs.evaluation import evaluate_returns
+
+    returns = {}
+    for name, z in contexts.items():
+        with model.using_context(z):
+            returns[name] = evaluate_returns(model, env_id, episodes, seed, n_envs=episodes)
+    return returns
+
+
 def context_rows(spec: RunSpec, model: Any, data: Any, wall: float,
                  contexts: dict[str, Any]) -> list[dict[str, Any]]:
     """The final policy evaluated under each named context (``<method>@<name>`` rows)."""
-    from oppo_sb.envs.evaluation import evaluate_returns
-
-    rows = []
-    for name, z in contexts.items():
-        with model.using_context(z):
-            returns = evaluate_returns(model, data.env_spec.id, EVAL_EPISODES, EVAL_SEED,
-                                       n_envs=EVAL_EPISODES)
-        rows.append(_score_row(spec, f"{spec.method}@{name}", returns.tolist(), wall,
-                               data.ref_scores))
-    return rows
+    return [_score_row(spec, f"{spec.method}@{name}", returns.tolist(), wall, data.ref_scores)
+            for name, returns in context_returns(model, data.env_spec.id, contexts).items()]
 
 
 def deployment_rows(spec: RunSpec, model: Any, data: Any, wall: float

@@ -186,9 +186,9 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str,
         labelled = {(r["dataset"], r["labels"], teacher(r), config_part(r["variant"]))
                     for r in used if r["method"] == "oppo"}
         # A label set only IQL+r_psi ran gets a row of its own; otherwise it shares OPPO's.
-        oppo_sets = {key[:3] for key in labelled}
-        label_keys = sorted(labelled | {(*label_set, "") for r in used if (label_set := (
-            r["dataset"], r["labels"], teacher(r))) not in oppo_sets})
+        label_sets = {(r["dataset"], r["labels"], teacher(r)) for r in used}
+        label_keys = sorted(labelled | {(*label_set, "") for label_set in
+                                        label_sets - {key[:3] for key in labelled}})
 
         def same_labels(d: str, n: int, h: int, method: str) -> list[dict[str, Any]]:
             return [r for r in select(used, dataset=d, labels=n, method=method)
