@@ -16,6 +16,7 @@ from harness import context_returns  # benchmarks/harness.py
 
 from oppo_sb import OPPO
 from oppo_sb.analysis import deployment_contexts
+from oppo_sb.errors import OPPOError
 from oppo_sb.minari_io import as_trajectory_dataset, normalized_score
 
 
@@ -30,8 +31,11 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
-    data = as_trajectory_dataset(f"minari:{args.dataset}")
-    model = OPPO.load(args.model)
+    try:
+        data = as_trajectory_dataset(f"minari:{args.dataset}")
+        model = OPPO.load(args.model)
+    except OPPOError as exc:  # unknown dataset, missing or corrupt model file: one line
+        raise SystemExit(f"eval_noise: {exc}") from None
     contexts = {"z*": model.context, **deployment_contexts(model, data)}
     print(f"{args.dataset}, {args.model}: {args.episodes} episodes from env seed {args.seed}")
     refs = data.ref_scores  # raw returns where the dataset names no reference scores
