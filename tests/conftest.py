@@ -44,3 +44,16 @@ def minari_store(tmp_path, monkeypatch):
     """An empty local Minari store for the duration of a test."""
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
     return tmp_path / "minari"
+
+
+@pytest.fixture()
+def disk_full(monkeypatch):
+    """Make ``os.replace`` fail in the given module, as a full disk would at the last step
+    of an atomic write; a test then checks that nothing half-written is left."""
+    def break_replace(module) -> None:
+        def boom(*args, **kwargs):
+            raise OSError("disk full")
+
+        monkeypatch.setattr(module.os, "replace", boom)
+
+    return break_replace

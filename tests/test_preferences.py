@@ -127,13 +127,10 @@ def test_unknown_format_version_is_rejected(prefs, tmp_path):
         PreferenceSet.load(tmp_path / "p")
 
 
-def test_save_leaves_no_partial_folder(prefs, tmp_path, monkeypatch):
+def test_save_leaves_no_partial_folder(prefs, tmp_path, disk_full):
     import oppo_sb.preferences as module
 
-    def boom(*args, **kwargs):
-        raise OSError("disk full")
-
-    monkeypatch.setattr(module.os, "replace", boom)
+    disk_full(module)
     with pytest.raises(OSError):
         prefs.save(tmp_path / "p")
     assert not (tmp_path / "p").exists()

@@ -63,13 +63,10 @@ def test_resumed_run_equals_an_uninterrupted_one(env, dataset, prefs, tmp_path):
     assert torch.equal(straight.z_star, resumed.z_star)
 
 
-def test_a_failed_save_leaves_no_file(trained, tmp_path, monkeypatch):
+def test_a_failed_save_leaves_no_file(trained, tmp_path, disk_full):
     import oppo_sb.save_util as module
 
-    def boom(*args, **kwargs):
-        raise OSError("disk full")
-
-    monkeypatch.setattr(module.os, "replace", boom)
+    disk_full(module)
     with pytest.raises(OSError):
         trained.save(tmp_path / "m.zip")
     assert list(tmp_path.iterdir()) == []
