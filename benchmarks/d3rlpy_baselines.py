@@ -124,11 +124,12 @@ def _set_random_state(saved: dict[str, Any]) -> None:
     random.setstate((version, tuple(state), gauss_next))
 
 
-def train(algo: Any, dataset: Any, steps: int, checkpoint: Path | None, every: int) -> float:
+def train(algo: Any, dataset: Any, steps: int, checkpoint: Path | None,
+          every: int) -> tuple[float, float]:
     """Fit ``steps`` gradient steps in chunks of ``every``, saving after each chunk to
     ``checkpoint`` (its ``.json`` names the current weights file, written last, so a run
-    killed mid-save resumes from the previous one). Returns the training wall time, summed
-    over sittings."""
+    killed mid-save resumes from the previous one). Returns the training wall time summed
+    over sittings, and the part of it from earlier sittings (0 for a fresh run)."""
     import d3rlpy
 
     meta_file = checkpoint.with_suffix(".json") if checkpoint else None
@@ -143,6 +144,7 @@ def train(algo: Any, dataset: Any, steps: int, checkpoint: Path | None, every: i
         algo.set_grad_step(meta["step"])
         _set_random_state(meta["random"])
         done, wall = meta["step"], meta["wall_s"]
+    earlier = wall
     chunk = every if every > 0 else steps
     while done < steps:
         n = min(chunk, steps - done)
@@ -163,7 +165,7 @@ def train(algo: Any, dataset: Any, steps: int, checkpoint: Path | None, every: i
             os.replace(tmp, meta_file)
             if previous and previous != weights.name:
                 meta_file.with_name(previous).unlink(missing_ok=True)
-    return wall
+    return wall, earlier
 
 
 def main() -> None:
@@ -202,7 +204,7 @@ def main() -> None:
     algo = build(args.algo, args)
     if args.checkpoint is not None:
         args.checkpoint.parent.mkdir(parents=True, exist_ok=True)
-    wall = train(algo, dataset, args.steps, args.checkpoint, args.checkpoint_every)
+    wall, earlier = train(algo, dataset, args.steps, args.checkpoint, args.checkpoint_every)
     if args.save_policy:
         algo.save_policy(args.save_policy)
     target, returns = None, []
@@ -214,7 +216,8 @@ def main() -> None:
                                   args.episodes, args.eval_seed, stateful=True)
     elif args.episodes:
         returns = rollout_returns(algo, env, args.episodes, args.eval_seed, stateful=False)
-    print(json.dumps({"returns": returns, "train_wall_s": wall, "target_return": target,
+    print(json.dumps({"returns": returns, "train_wall_s": wall, "earlier_train_wall_s": earlier,
+                      "target_return": target,
                       "d3rlpy": d3rlpy.__version__}))
 
 

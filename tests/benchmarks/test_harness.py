@@ -617,6 +617,14 @@ def test_an_interrupted_d3rlpy_baseline_resumes_bit_exact(tmp_path, minari_store
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert json.loads((tmp_path / "resumed.json").read_text())["step"] == 60
 
+    def report(done):
+        return json.loads([ln for ln in done.stdout.splitlines() if ln.startswith("{")][-1])
+
+    # the first sitting's training still counts
+    assert report(resumed)["earlier_train_wall_s"] == meta["wall_s"] > 0
+    assert report(resumed)["train_wall_s"] > meta["wall_s"]
+    assert report(whole)["earlier_train_wall_s"] == 0
+
     def tensors(saved, prefix=""):
         items = saved.items() if isinstance(saved, dict) else (
             enumerate(saved) if isinstance(saved, (list, tuple)) else ())
