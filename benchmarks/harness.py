@@ -558,7 +558,7 @@ def job_d3rlpy(spec: RunSpec) -> list[dict[str, Any]]:
         if successes is not None:
             extra["success_rate"] = float(successes.mean())
     # this sitting's whole job, plus the training of the sittings before it (as OPPO's rows)
-    wall = time.perf_counter() - started + out.get("earlier_train_wall_s", 0.0)
+    wall = time.perf_counter() - started + out["earlier_train_wall_s"]
     rows = [_score_row(spec, spec.method, returns, wall, minari_ref_scores(source),
                        train_wall_s=out["train_wall_s"], d3rlpy=out["d3rlpy"],
                        target_return=out["target_return"], **extra)]
