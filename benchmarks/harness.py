@@ -404,7 +404,8 @@ def job_oppo(spec: RunSpec) -> list[dict[str, Any]]:
             except Exception as exc:  # matplotlib missing: keep the numbers
                 print(f"no figure: {exc}", file=sys.stderr)
                 picture = None
-            base = {k: v for k, v in rows[0].items() if k not in ("success_rate", "context_use")}
+            base = {k: v for k, v in rows[0].items()
+                    if k not in ("success_rate", "context_use", "best_eval")}
             rows.append({**base, "method": "zspace", "percentile": space.percentile,
                          "near_return": space.near_return(),
                          "mean_window_return": float(space.returns.mean()),

@@ -277,7 +277,7 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str,
               "context the policy was trained on), and the dataset embedding nearest to z*. "
               "Rows made after training by `python benchmarks/harness.py deploy` carry its "
               "command.")
-    tracked = [r for r in rows if r.get("best_eval")]
+    tracked = [r for r in rows if r.get("best_eval") and r["method"] != "zspace"]
     if tracked:
         block("(h) Final policy against the best evaluation seen during training",
               ["dataset", "method", "labels", "variant", "seed", "final", "best (step)"],

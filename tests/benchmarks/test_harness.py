@@ -542,6 +542,11 @@ def test_tracked_runs_show_final_and_best_apart(tmp_path):
     text = out.read_text()
     assert "| hopper-medium | OPPO | 1000 | alpha=0.05 | 0 | 20.0 | 31.3 (1000) |" in text
     assert "--datasets  " not in text  # tables without rows print no reproduce line
+    # a z-space row copied from that run (as rows made before the fix did) is no second run
+    space = {**row, "method": "zspace", "percentile": 99.0, "near_return": 1.0,
+             "mean_window_return": 1.0}
+    tables.write_tables([row, space], out)
+    assert "| zspace |" not in out.read_text()
 
 
 @pytest.mark.filterwarnings("ignore:`torch.jit.trace` is deprecated:DeprecationWarning")
