@@ -876,6 +876,11 @@ def main() -> None:
     job.add_argument("spec")
     table = sub.add_parser("table", help="rewrite benchmarks/RESULTS.md")
     table.add_argument("--output", type=Path, default=HERE / "RESULTS.md")
+    aim = sub.add_parser("aim", help="rewrite benchmarks/AIM.md: the aim against every "
+                         "results file")
+    aim.add_argument("--results", type=Path, action="append",
+                     help="a results file (repeat; default: every benchmarks/results*.jsonl)")
+    aim.add_argument("--output", type=Path, default=HERE / "AIM.md")
     use = sub.add_parser("deploy", help="add deployment-variant rows to finished OPPO runs "
                          "from their saved models")
     use.add_argument("--threads", type=int, default=1)
@@ -888,6 +893,12 @@ def main() -> None:
         command_job(args)
     elif args.command == "deploy":
         command_deploy(args)
+    elif args.command == "aim":
+        from tables import write_aim  # benchmarks/tables.py
+
+        files = args.results or sorted(HERE.glob("results*.jsonl"))
+        write_aim({os.path.relpath(f.resolve(), ROOT): load_results(f) for f in files},
+                  args.output, invocation())
     else:
         from tables import write_tables  # benchmarks/tables.py
 

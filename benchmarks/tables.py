@@ -460,3 +460,107 @@ def write_tables(rows: list[dict[str, Any]], path: Path,
     from oppo_sb.save_util import atomic_bytes
 
     atomic_bytes(path, "\n".join(lines).encode())
+
+
+AIM_DATASETS = ("hopper-medium-replay", "hopper-medium", "walker2d-medium-replay",
+                "walker2d-medium", "halfcheetah-medium-replay", "halfcheetah-medium")
+AIM_STEPS = 30000
+PLANNED_STEPS = {"walker2d-medium": 10000, "halfcheetah-medium-replay": 10000,
+                 "halfcheetah-medium": 10000}
+"""The benchmark plan's shorter budgets (every other dataset: AIM_STEPS)."""
+AIM_READS_Z = 0.2  # own-z action error at least this much below the shuffled one
+
+
+def aim_rows(source: str, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One results file's standing against the aim, dataset by dataset, at the longest
+    budget where OPPO (with its table-f figures) and IQL+r_psi were both measured with the
+    default config and labels."""
+    plain = [r for r in rows if shown_variant(r) == "" and r["labels"] == DEFAULT_LABELS
+             and "success_rate" not in r]
+    out = []
+    for d in sorted({r["dataset"] for r in plain}):
+        oppo = [r for r in select(plain, dataset=d, method="oppo") if "context_use" in r]
+        budgets = sorted({(r["steps"], r["preset"]) for r in oppo}
+                         & {(r["steps"], r["preset"]) for r in select(plain, dataset=d,
+                                                                      method="iql+rpsi")})
+        if not budgets:
+            continue
+        steps, preset = budgets[-1]
+        here = select(plain, dataset=d, steps=steps, preset=preset)
+        mine = [r for r in oppo if (r["steps"], r["preset"]) == (steps, preset)]
+        own = float(np.mean([r["context_use"]["own"] for r in mine]))
+        shuffled = float(np.mean([r["context_use"]["shuffled"] for r in mine]))
+        low = select(here, method="oppo@z_low")
+        out.append({"source": source, "dataset": d, "steps": steps, "preset": preset,
+                    "lower": 1 - own / shuffled, "own": own, "shuffled": shuffled,
+                    "z_low": verdict(mine, low) if low else "-",
+                    "rpsi": verdict(mine, select(here, method="iql+rpsi")),
+                    "cells": f"{cell(mine)} against {cell(select(here, method='iql+rpsi'))}"})
+    return out
+
+
+def aim_section(results: dict[str, list[dict[str, Any]]]) -> list[str]:
+    """The aim (at >= AIM_STEPS steps: the policy reads z, z* > z_low on every dataset, OPPO
+    >= IQL+r_psi on at least 4 of the 6 MuJoCo datasets) against every results file's rows."""
+    found = sorted((a for source, rows in results.items() for a in aim_rows(source, rows)),
+                   key=lambda a: (AIM_DATASETS.index(a["dataset"]) if a["dataset"] in
+                                  AIM_DATASETS else len(AIM_DATASETS), a["dataset"], a["source"]))
+    body = [[a["dataset"], f"`{a['source']}`", f"{a['steps']}, {a['preset']}",
+             f"{a['own']:.4f} / {a['shuffled']:.4f} ({a['lower']:.0%} lower)", a["z_low"],
+             a["rpsi"], a["cells"]] for a in found]
+    lines = ["## The aim, across the results files", "",
+             f"The aim: at >= {AIM_STEPS} gradient steps OPPO's policy reads z (its action "
+             f"error with its own z at least {AIM_READS_Z:.0%} below a shuffled z, table f), "
+             "z* scores above z_low on every dataset, and OPPO >= IQL+r_psi (the two-step "
+             f"pipeline on the same labels) on at least 4 of the {len(AIM_DATASETS)} MuJoCo "
+             "datasets. Each row is one results file (one machine's build of the data) at "
+             "the longest budget where OPPO and IQL+r_psi were both measured (default config, "
+             f"{DEFAULT_LABELS} labels); verdicts as in each file's summary.", ""]
+    if not body:
+        return [*lines, "Nothing measured yet.", ""]
+    lines += markdown(["dataset", "results", "budget", "own / shuffled z error",
+                       "z* > z_low", "OPPO >= IQL+r_psi", "cells"], body)
+
+    def count(at_least: int | None) -> tuple[list[str], list[str]]:
+        rows = [a for a in found if a["dataset"] in AIM_DATASETS and a["steps"] >= (
+            PLANNED_STEPS.get(a["dataset"], AIM_STEPS) if at_least is None else at_least)]
+        measured = sorted({a["dataset"] for a in rows}, key=AIM_DATASETS.index)
+        longest = {d: max(a["steps"] for a in rows if a["dataset"] == d) for d in measured}
+        held = [d for d in measured if all(a["rpsi"] == "holds" for a in rows
+                                          if a["dataset"] == d and a["steps"] == longest[d])]
+        return measured, held
+
+    planned = ", ".join(f"{d} {n}" for d, n in PLANNED_STEPS.items())
+    for at_least in (AIM_STEPS, None, 1):
+        measured, held = count(at_least)
+        where = {AIM_STEPS: f"at >= {AIM_STEPS} steps", 1: "at any budget"}.get(
+            at_least, f"at the benchmark plan's budgets ({AIM_STEPS} steps; {planned})")
+        missing = [d for d in AIM_DATASETS if d not in measured]
+        lines += ["", f"{where.capitalize()}: OPPO >= IQL+r_psi holds on {len(held)} of "
+                  f"{len(AIM_DATASETS)} datasets ({', '.join(held) or 'none'}; a dataset "
+                  "counts where every row at its longest budget holds)"
+                  + (f"; not measured: {', '.join(missing)}." if missing else ".")]
+    reads = [a for a in found if a["steps"] >= AIM_STEPS]
+    lines += ["", f"At >= {AIM_STEPS} steps the policy reads z on "
+              f"{sum(a['lower'] >= AIM_READS_Z for a in reads)} of {len(reads)} rows and z* > "
+              f"z_low holds on {sum(a['z_low'] == 'holds' for a in reads)} of {len(reads)}. "
+              f"The aim is {'met' if _aim_met(reads) else 'not met'}.", ""]
+    return lines
+
+
+def _aim_met(rows: list[dict[str, Any]]) -> bool:
+    held = {a["dataset"] for a in rows if a["rpsi"] == "holds"} - {
+        a["dataset"] for a in rows if a["rpsi"] != "holds"}
+    return (len(held & set(AIM_DATASETS)) >= 4 and bool(rows)
+            and all(a["lower"] >= AIM_READS_Z and a["z_low"] == "holds" for a in rows)
+            and {a["dataset"] for a in rows} >= set(AIM_DATASETS))
+
+
+def write_aim(results: dict[str, list[dict[str, Any]]], path: Path, command: str) -> None:
+    from oppo_sb.save_util import atomic_bytes
+
+    sources = ", ".join(f"`{s}`" for s in results)
+    text = ["# Where the aim stands", "",
+            f"Generated by `{command}` from {sources} (edit the harness, not this file).", "",
+            *aim_section(results)]
+    atomic_bytes(path, "\n".join(text).encode())
