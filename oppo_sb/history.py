@@ -126,7 +126,7 @@ class ContextBuffer:
         return buffer, single
 
     def copy(self) -> ContextBuffer:
-        return ContextBuffer.from_state(self.as_state())
+        return ContextBuffer(*(a.copy() for a in self.as_state()))
 
     def as_state(self) -> tuple[np.ndarray, ...]:
         return self.observations, self.actions, self.timesteps, self.lengths
@@ -143,6 +143,8 @@ class ContextBuffer:
 
     def clear(self, rows: np.ndarray) -> None:
         """Forget the history of rows where ``rows`` (N,) bool is set."""
+        if not rows.any():
+            return
         self.observations[rows] = 0.0
         self.actions[rows] = 0.0
         self.timesteps[rows] = 0

@@ -449,13 +449,16 @@ class OPPO:
     # ------------------------------------------------------------------------------ contexts
     def _to_torch(self, batch: Batch) -> TensorBatch:
         """Normalise states and move a numpy batch to the model's device."""
-        states = (batch.states - self.state_mean) / self.state_std
-        states[~batch.mask] = 0.0
+        padded = not batch.mask.all()
+        states = batch.states - self.state_mean
+        states /= self.state_std
+        if padded:
+            states[~batch.mask] = 0.0
         timesteps = np.minimum(batch.timesteps, self.config.max_timestep - 1)
         return TensorBatch(self._tensor(states, np.float32),
                            self._tensor(batch.actions, np.float32),
                            self._tensor(timesteps, np.int64), self._tensor(batch.mask, np.bool_),
-                           padded=not bool(batch.mask.all()))
+                           padded=bool(padded))
 
     def _tensor(self, array: np.ndarray, dtype: type) -> torch.Tensor:
         """``array`` on the device; on a CPU without a copy where it already has the dtype
@@ -586,7 +589,7 @@ class OPPO:
                                 "own sizes; pass state=None, episode_start=True to start afresh")
         buffer.clear(starts)
         buffer.push(obs)
-        actions = self._act(buffer, context)
+        actions = self._act(buffer, context, checked=state is None)
         buffer.record(actions)
         out_state = buffer.as_state()
         if state is None:  # the caller's copy never aliases the model's own history
@@ -628,16 +631,19 @@ class OPPO:
         return actions[0] if single else actions
 
     @torch.inference_mode()
-    def _act(self, history: ContextBuffer, context: Any) -> np.ndarray:
-        """The newest step's action for every row of ``history`` (both predict paths)."""
+    def _act(self, history: ContextBuffer, context: Any, checked: bool = False) -> np.ndarray:
+        """The newest step's action for every row of ``history`` (both predict paths);
+        ``checked``: the model's own history, whose every observation was checked on entry
+        and whose actions and timesteps it wrote itself, so it is not checked again."""
         observations, actions, timesteps = history.observations, history.actions, \
             history.timesteps
-        if not (np.isfinite(observations).all() and np.isfinite(actions).all()):
-            raise OPPOError("the history (a caller's state or HistoryWrapper dict) contains NaN "
-                            "or inf")
-        if timesteps.min(initial=0) < 0:  # above max_timestep they share its last embedding
-            raise OPPOError("history timesteps must be >= 0; pass the state predict returned, "
-                            "or episode_start=True to start afresh")
+        if not checked:
+            if not (np.isfinite(observations).all() and np.isfinite(actions).all()):
+                raise OPPOError("the history (a caller's state or HistoryWrapper dict) contains "
+                                "NaN or inf")
+            if timesteps.min(initial=0) < 0:  # above max_timestep: its last embedding
+                raise OPPOError("history timesteps must be >= 0; pass the state predict "
+                                "returned, or episode_start=True to start afresh")
         _set_training(self.policy, False)
         batch = self._to_torch(Batch(observations, actions, timesteps, history.mask))
         if context is not None:

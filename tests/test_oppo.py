@@ -220,3 +220,27 @@ def test_predict_acts_with_the_weights_training_left(trained, dataset, prefs, tm
     assert not np.allclose(after, before, atol=1e-4)
     np.testing.assert_allclose(after, actions(OPPO.load(trained.save(tmp_path / "m"))),
                                atol=1e-6)
+
+
+def test_batches_reach_the_networks_normalised_with_padded_steps_zeroed(trained):
+    from oppo_sb.data import Batch
+
+    K, S = TINY.context_len, trained.observation_space.shape[0]
+    A = trained.action_space.shape[0]
+    rng = np.random.default_rng(0)
+    states = rng.normal(size=(2, K, S)).astype(np.float32)
+    given = states.copy()
+    mask = np.ones((2, K), bool)
+    mask[1, :2] = False  # row 1: an episode's third step, two padded slots first
+    timesteps = np.full((2, K), 999)  # beyond max_timestep: clipped to its last embedding
+    batch = trained._to_torch(Batch(states, np.zeros((2, K, A), np.float32), timesteps, mask))
+    expected = (states - trained.state_mean) / trained.state_std
+    expected[1, :2] = 0.0
+    assert batch.padded and torch.equal(batch.attention_mask, torch.from_numpy(mask))
+    np.testing.assert_allclose(batch.states.numpy(), expected, rtol=1e-6)
+    assert (batch.timesteps == TINY.max_timestep - 1).all()
+    full = trained._to_torch(Batch(states[:1], np.zeros((1, K, A), np.float32),
+                                   timesteps[:1], mask[:1]))
+    assert not full.padded and full.attention_mask is None
+    np.testing.assert_allclose(full.states.numpy(), expected[:1], rtol=1e-6)
+    assert np.array_equal(states, given)  # the caller's arrays are left as they were
