@@ -157,6 +157,10 @@ class RunSpec:
     machine: str = ""
     date: str = ""
     command: str = ""
+    precision: str = "fp32"
+    """What OPPO computed its products in, "fp32" or "bf16" (``--precision auto`` resolved on
+    the machine that ran it; rows older than the field trained in fp32, as do the d3rlpy
+    baselines)."""
 
     @classmethod
     def of(cls, row: dict[str, Any]) -> RunSpec:
@@ -289,8 +293,8 @@ def _row(spec: RunSpec, method: str, wall: float, **fields: Any) -> dict[str, An
     return {**{k: getattr(spec, k) for k in ("dataset", "seed", "steps", "labels", "variant",
                                              "preset", "segment_len", "data")},
             "horizon": spec.teacher_horizon, "method": method, **fields,
-            "wall_s": round(wall, 1), "machine": spec.machine, "date": spec.date,
-            "command": spec.command}
+            "wall_s": round(wall, 1), "machine": spec.machine, "precision": spec.precision,
+            "date": spec.date, "command": spec.command}
 
 
 def _score_row(spec: RunSpec, method: str, returns: list[float], wall: float,
@@ -479,8 +483,14 @@ def train_resumably(spec: RunSpec, data: Any, prefs: Any, config: Any,
     progress: dict[str, Any] = {"wall_s": 0.0, "step": 0, "best": None}
     if progress_file.exists():
         progress = json.loads(progress_file.read_text())
+        began = progress.get("precision", "fp32")  # files older than the field
+        if began != spec.precision:  # one row, one precision: never finish a run in another
+            raise SystemExit(f"{final.stem} began in {began}; resume it with --precision "
+                             f"{began}, or delete {progress_file.name} and its checkpoint "
+                             "to start it again")
+    progress["precision"] = spec.precision
     if final.exists():  # trained, but its rows were never written
-        model = OPPO.load(final, device=spec.device)
+        model = OPPO.load(final, device=spec.device, precision=spec.precision)
         if model.config != config:
             raise SystemExit(f"{final} was trained with another config; delete it (and "
                              f"{progress_file.name}) to start this run again")
@@ -500,7 +510,7 @@ def train_resumably(spec: RunSpec, data: Any, prefs: Any, config: Any,
         write_atomically(progress_file, json.dumps(progress))
 
     model = train(data, prefs, config, spec.steps, final, seed=spec.seed,
-                  device=spec.device,
+                  device=spec.device, precision=spec.precision,
                   checkpoint_every=spec.checkpoint_every or 0, after_chunk=record)
     return model, progress
 
@@ -601,6 +611,13 @@ def run_job(spec: RunSpec) -> list[dict[str, Any]]:
     _threads(spec.threads)
     spec = dataclasses.replace(spec, machine=machine(spec.device))  # the node it runs on
     if spec.method in ("oppo", "oppo-a"):
+        import torch
+
+        from oppo_sb.device import resolve_precision
+
+        # "auto" resolves on the node that trains (its row records what it chose)
+        spec = dataclasses.replace(spec, precision=resolve_precision(
+            spec.precision, torch.device(spec.device)))
         return job_oppo(spec)
     return job_d3rlpy(spec)
 
@@ -618,8 +635,8 @@ def describe(row: dict[str, Any]) -> str:
 
 
 def check_device(args: argparse.Namespace) -> None:
-    """One line, before any run starts, where ``--device`` and ``--gpus-per-run`` disagree
-    with each other or with this machine."""
+    """One line, before any run starts, where ``--device``, ``--gpus-per-run`` and
+    ``--precision`` disagree with each other or with this machine."""
     if args.gpus_per_run and args.device != "cuda":
         raise SystemExit("--gpus-per-run reserves GPUs that runs on the CPU would not use; "
                          "add --device cuda")
@@ -630,6 +647,14 @@ def check_device(args: argparse.Namespace) -> None:
             raise SystemExit("--device cuda: this machine has no CUDA GPU that torch can use; "
                              "use --device cpu, or a Ray cluster with GPUs (--address, "
                              "--gpus-per-run)")
+    if args.precision == "bf16" and not args.address:
+        from oppo_sb.device import resolve_device, resolve_precision
+        from oppo_sb.errors import OPPOError
+
+        try:
+            resolve_precision("bf16", resolve_device(args.device))
+        except OPPOError as exc:
+            raise SystemExit(f"--precision bf16: {exc}") from None
 
 
 def command_run(args: argparse.Namespace) -> None:
@@ -660,7 +685,7 @@ def command_run(args: argparse.Namespace) -> None:
                        str(figures_for(args.results)), args.checkpoint_every,
                        args.track_best, args.device, machine(),
                        datetime.date.today().isoformat(),
-                       invocation())
+                       invocation(), args.precision if method in ("oppo", "oppo-a") else "fp32")
         if spec.key in done:
             print(f"skip {method} {dataset} seed {seed} (in {args.results})", flush=True)
             continue
@@ -867,6 +892,9 @@ def main() -> None:
     run.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
                      help="where every run trains (OPPO and the d3rlpy baselines)")
     run.add_argument("--threads", type=int, default=1, help="torch threads per run")
+    run.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
+                     help="OPPO's products: auto (bf16 where the CPU or GPU has bf16 "
+                          "arithmetic), fp32 or bf16; recorded in each row")
     run.add_argument("--checkpoint-every", type=int, default=1000,
                      help="every run saves a checkpoint this often (steps); a rerun "
                           "resumes from it")

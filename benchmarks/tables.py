@@ -155,7 +155,11 @@ def ordering_note(ordered: Sequence[dict[str, Any]]) -> str:
 
 def budget_section(rows: list[dict[str, Any]], steps: int, preset: str,
                    results: str = "") -> list[str]:
-    out = [f"## Budget: {steps} gradient steps, `{preset}` preset", ""]
+    # OPPO's precision (rows before the field: fp32), named where it is not fp32 alone
+    computed = sorted({r.get("precision", "fp32") for r in rows
+                       if r["method"].split("@")[0] in ("oppo", "oppo-a")})
+    named = f", OPPO in {' and '.join(computed)}" if computed not in ([], ["fp32"]) else ""
+    out = [f"## Budget: {steps} gradient steps, `{preset}` preset{named}", ""]
     datasets = sorted({r["dataset"] for r in rows})
     base = [r for r in rows if r["variant"] == "" and r["labels"] == DEFAULT_LABELS]
 

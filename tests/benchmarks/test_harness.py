@@ -255,6 +255,83 @@ def test_runs_train_on_the_device_asked_for_and_rows_name_it(tmp_path, monkeypat
     assert seen["train"] == "cuda"
 
 
+def test_oppo_runs_train_in_the_precision_the_node_resolves_and_rows_name_it(tmp_path,
+                                                                            monkeypatch):
+    """--precision auto resolves where the run trains (bf16 on a node with bf16 arithmetic),
+    reaches OPPO's training and is recorded; rows before the field trained in fp32."""
+    import dataclasses
+
+    import oppo_sb.device
+    import oppo_sb.training
+
+    assert harness.RunSpec.of(_row("oppo", 0, 0.0)).precision == "fp32"
+    spec = dataclasses.replace(harness.RunSpec.of(_row("oppo", 0, 0.0)), precision="auto")
+    seen = {}
+    monkeypatch.setattr(harness, "job_oppo", lambda s: seen.setdefault("oppo", s) and [])
+    monkeypatch.setattr(oppo_sb.device, "_cpu_flags", lambda: frozenset({"avx512_bf16"}))
+    harness.run_job(spec)
+    assert seen["oppo"].precision == "bf16"
+    assert harness._row(seen["oppo"], "oppo", 1.0)["precision"] == "bf16"
+    monkeypatch.setattr(oppo_sb.device, "_cpu_flags", lambda: frozenset({"avx2"}))
+    harness.run_job(dataclasses.replace(spec, method="oppo-a"))
+    assert seen["oppo"].precision == "bf16"  # the first call's spec is kept by setdefault
+    seen.clear()
+    harness.run_job(spec)
+    assert seen["oppo"].precision == "fp32"
+    monkeypatch.setattr(harness, "RUNS", tmp_path / "runs")
+    monkeypatch.setattr(oppo_sb.training, "train",
+                        lambda *args, **kwargs: seen.setdefault("train", kwargs["precision"]))
+    harness.train_resumably(dataclasses.replace(seen["oppo"], precision="bf16"), None, None,
+                            None)
+    assert seen["train"] == "bf16"
+
+
+def test_bf16_asked_for_where_the_cpu_has_none_is_one_line_before_any_run(tmp_path,
+                                                                          monkeypatch):
+    import oppo_sb.device
+
+    monkeypatch.setattr(oppo_sb.device, "_cpu_flags", lambda: frozenset({"avx2"}))
+    monkeypatch.setattr(harness, "launch", lambda argv, env: pytest.fail("a run started"))
+    monkeypatch.setattr(sys, "argv", ["harness.py", "run", "--scheduler", "local",
+                                      "--precision", "bf16", "--results",
+                                      str(tmp_path / "r.jsonl")])
+    with pytest.raises(SystemExit, match="--precision bf16: .*auto"):
+        harness.main()
+    assert not (tmp_path / "r.jsonl").exists()
+
+
+def test_a_run_begun_in_one_precision_is_never_finished_in_another(tmp_path, monkeypatch):
+    import dataclasses
+
+    import oppo_sb.training
+
+    monkeypatch.setattr(harness, "RUNS", tmp_path / "runs")
+    spec = dataclasses.replace(harness.RunSpec.of(_row("oppo", 0, 0.0)), precision="bf16")
+    progress = spec.final_model_file.with_name(spec.final_model_file.stem + ".progress.json")
+    progress.parent.mkdir(parents=True)
+    progress.write_text(json.dumps({"wall_s": 1.0, "step": 1000, "best": None}))  # no field
+    monkeypatch.setattr(oppo_sb.training, "train", lambda *a, **k: pytest.fail("it trained"))
+    with pytest.raises(SystemExit, match="began in fp32; resume it with --precision fp32"):
+        harness.train_resumably(spec, None, None, None)
+    progress.write_text(json.dumps({"wall_s": 1.0, "step": 1000, "best": None,
+                                    "precision": "bf16"}))
+    monkeypatch.setattr(oppo_sb.training, "train", lambda *a, **k: k["after_chunk"])
+    record = harness.train_resumably(spec, None, None, None)[0]
+    record(SimpleNamespace(num_timesteps=2000), 2.0)
+    assert json.loads(progress.read_text())["precision"] == "bf16"
+
+
+def test_a_budget_heading_names_oppos_precision_unless_it_is_fp32_alone(tmp_path):
+    out = tmp_path / "RESULTS.md"
+    tables.write_tables([_row("oppo", 0, 50.0), _row("bc", 0, 40.0)], out)
+    assert "## Budget: 1000 gradient steps, `cpu` preset\n" in out.read_text()
+    bf16 = [{**_row("oppo", 0, 50.0), "precision": "bf16"}, _row("bc", 0, 40.0)]
+    tables.write_tables(bf16, out)
+    assert "## Budget: 1000 gradient steps, `cpu` preset, OPPO in bf16\n" in out.read_text()
+    tables.write_tables([*bf16, _row("oppo", 1, 50.0)], out)
+    assert "`cpu` preset, OPPO in bf16 and fp32\n" in out.read_text()
+
+
 def test_dt_on_a_manipulation_dataset_is_refused_before_the_grid_starts(tmp_path, monkeypatch,
                                                                           capsys):
     monkeypatch.setattr(harness, "data_stamp", lambda dataset: (
