@@ -43,7 +43,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from oppo_sb import OPPO, OPPOConfig, PreferenceSet, TrajectoryDataset, scripted_preferences
 from oppo_sb import nets as nets_module
 from oppo_sb import oppo as oppo_module
-from oppo_sb.device import native_bf16, resolve_device, resolve_precision
+from oppo_sb.device import acting_precision, native_bf16, resolve_device, resolve_precision
 
 OBS_DIM, ACT_DIM = 11, 3
 PRESETS: dict[str, dict[str, Any]] = {"paper": {}, "cpu": {"embed_dim": 64, "n_layer": 2}}
@@ -236,9 +236,8 @@ def main() -> None:
         return
     rows: list[tuple[str, float, float, str]] = []
     flops = 0.0
-    models = {}
     for precision in precisions:
-        model = models[precision] = new_model(config, str(device), precision)
+        model = new_model(config, str(device), precision)
         if not flops:
             with FlopCounterMode(display=False) as counter:
                 model.train_step(dataset, prefs)
@@ -260,12 +259,15 @@ def main() -> None:
               f"{precision} matmul peak: oppo-sb {flops / fast / peaks[precision]:.1%}, "
               f"baseline {flops / base / peaks[precision]:.1%}")
 
-    model = models[auto]
+    model = new_model(config, str(device), "auto")  # as a user's: fp32 where bf16 is slower
     for n_envs, reps in ((1, 300), (16, 100), (64, 40)):
         fast, base = alternating(partial(acting_latency, model, n_envs, reps),
                                  partial(_baseline_act, model, n_envs, reps),
                                  max(args.rounds // 2, 1))
-        rows.append((f"predict ms, batch {n_envs} ({auto})", fast * 1e3, base * 1e3, "lower"))
+        here = acting_precision(auto, device, n_envs, 3 * config.context_len - 1,
+                                config.embed_dim)
+        rows.append((f"predict ms, batch {n_envs} (auto: {here})", fast * 1e3, base * 1e3,
+                     "lower"))
 
     if device.type == "cpu":
         fast_mem = memory_in_child(False, args.memory_steps, args.preset)

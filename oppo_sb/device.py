@@ -71,6 +71,25 @@ def resolve_precision(name: str, device: torch.device) -> str:
     return name
 
 
+BF16_ACTING_MIN_WORK = 4e6
+"""Below this batch x tokens x width^2, ``precision="auto"`` acts in fp32 on a CPU even where it
+trains in bf16: there bf16's casts cost more than its faster products save. Measured on an
+AVX512-BF16 CPU (2-core AMD EPYC, Zen 5, 2 threads, README "Speed and memory"): at width 128
+and 59 tokens fp32 acted in 0.65 against 0.85 ms at batch 1 and level at batch 4, bf16 ahead
+from batch 6; at width 64 level at batch 16, bf16 ahead at 64."""
+
+
+def acting_precision(precision: str, device: torch.device, batch: int, tokens: int,
+                     width: int) -> str:
+    """The precision ``predict`` computes a batch in under ``precision="auto"``: bf16 only
+    where it is faster, which on a CPU takes products of at least
+    :data:`BF16_ACTING_MIN_WORK` (a GPU keeps bf16)."""
+    if precision == "bf16" and device.type == "cpu" \
+            and batch * tokens * width * width < BF16_ACTING_MIN_WORK:
+        return "fp32"
+    return precision
+
+
 def autocast(device: torch.device, precision: str) -> AbstractContextManager[None]:
     """bf16 autocast for ``precision == "bf16"`` (weights and optimiser state stay fp32); in
     fp32 nothing at all (a disabled ``torch.autocast`` still costs tens of microseconds per
@@ -80,4 +99,5 @@ def autocast(device: torch.device, precision: str) -> AbstractContextManager[Non
     return torch.autocast(device.type, dtype=torch.bfloat16)
 
 
-__all__ = ["PRECISIONS", "autocast", "native_bf16", "resolve_device", "resolve_precision"]
+__all__ = ["BF16_ACTING_MIN_WORK", "PRECISIONS", "acting_precision", "autocast", "native_bf16",
+           "resolve_device", "resolve_precision"]

@@ -32,7 +32,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from oppo_sb import __version__
 from oppo_sb.config import OPPOConfig
 from oppo_sb.data import Batch, TrajectoryDataset
-from oppo_sb.device import autocast, resolve_device, resolve_precision
+from oppo_sb.device import acting_precision, autocast, resolve_device, resolve_precision
 from oppo_sb.errors import OPPOError
 from oppo_sb.history import ContextBuffer
 from oppo_sb.minari_io import as_trajectory_dataset
@@ -126,7 +126,10 @@ class OPPO:
         AVX512-BF16 on a CPU, compute capability >= 8.0 on a GPU; fp32 elsewhere), ``"fp32"``
         or ``"bf16"`` (matrix products under bf16 autocast; weights, optimiser state and losses
         stay fp32). Chosen per machine: a model file records what it was trained with, and
-        loads in whatever ``precision`` the new machine resolves
+        loads in whatever ``precision`` the new machine resolves. Under ``"auto"`` a
+        ``predict`` batch too small for bf16 to pay on a CPU (a single env at the paper's
+        sizes) runs in fp32 (:data:`oppo_sb.device.BF16_ACTING_MIN_WORK`); ``"bf16"`` acts in
+        bf16 whatever the batch
     :param compile: run ``predict``'s arithmetic through ``torch.compile`` (inductor; needs a
         C++ compiler). Acting only: each new batch size, and a history with or without
         padding, compiles once (22 to 29 s measured on a 2-core CPU); on that CPU it then
@@ -175,6 +178,7 @@ class OPPO:
         self.device = resolve_device(device)
         self.precision = resolve_precision(precision, self.device)
         """The precision this model computes in here: ``"fp32"`` or ``"bf16"``."""
+        self._auto_precision = precision == "auto"  # acts in fp32 where bf16 is slower
         self.trained_precision: str | None = None
         """The precision of the last ``learn`` (also when it ran on another machine)."""
         self.compile = bool(compile)
@@ -651,7 +655,12 @@ class OPPO:
         else:
             z = self.z_star if self._context is None else self._context
         z = z.expand(batch.states.shape[0], -1)
-        with autocast(self.device, self.precision):
+        precision = self.precision
+        if self._auto_precision:  # small batches act faster in fp32 on a CPU
+            precision = acting_precision(precision, self.device, batch.states.shape[0],
+                                         3 * self.config.context_len - 1,
+                                         self.config.embed_dim)
+        with autocast(self.device, precision):
             predicted = self._acting_policy(batch.states, batch.actions, z, batch.timesteps,
                                             batch.attention_mask)
         return predicted.cpu().numpy()

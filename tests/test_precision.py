@@ -8,7 +8,7 @@ from stable_baselines3.common.logger import configure
 
 import oppo_sb.device
 from oppo_sb import OPPO, OPPOError
-from oppo_sb.device import resolve_device, resolve_precision
+from oppo_sb.device import acting_precision, resolve_device, resolve_precision
 from tests.conftest import TINY
 
 CPU = torch.device("cpu")
@@ -81,3 +81,29 @@ def test_fp32_model_acts_alike_in_bf16(bf16_cpu, env, dataset, prefs, tmp_path):
     assert bf16.trained_precision == "fp32"
     np.testing.assert_allclose(bf16.predict(obs, episode_start=True)[0],
                                trained.predict(obs, episode_start=True)[0], atol=0.05)
+
+
+def test_auto_acts_in_bf16_only_on_products_big_enough_to_pay():
+    paper = dict(tokens=59, width=128)  # K 20: 3K - 1 tokens per action
+    assert acting_precision("bf16", CPU, 1, **paper) == "fp32"
+    assert acting_precision("bf16", CPU, 16, **paper) == "bf16"
+    assert acting_precision("bf16", CPU, 64, tokens=59, width=64) == "bf16"
+    assert acting_precision("fp32", CPU, 64, **paper) == "fp32"
+    assert acting_precision("bf16", torch.device("cuda"), 1, **paper) == "bf16"
+
+
+def test_auto_predicts_small_batches_in_fp32_and_large_ones_in_bf16(bf16_cpu, env, dataset,
+                                                                   prefs, tmp_path,
+                                                                   monkeypatch):
+    trained = OPPO(env, config=TINY, seed=0, device="cpu", precision="fp32")
+    trained.learn(dataset, prefs, total_steps=20, log_interval=0)
+    trained.save(tmp_path / "m.zip")
+    obs = np.random.default_rng(2).uniform(-1, 1, (4, 2)).astype(np.float32)
+    fp32 = OPPO.load(tmp_path / "m.zip", precision="fp32").predict(obs, episode_start=True)[0]
+    bf16 = OPPO.load(tmp_path / "m.zip", precision="bf16").predict(obs, episode_start=True)[0]
+    assert not np.array_equal(fp32, bf16)
+    auto = OPPO.load(tmp_path / "m.zip")
+    assert auto.precision == "bf16"  # what it would train in here
+    np.testing.assert_array_equal(auto.predict(obs, episode_start=True)[0], fp32)
+    monkeypatch.setattr(oppo_sb.device, "BF16_ACTING_MIN_WORK", 0)  # every batch big enough
+    np.testing.assert_array_equal(auto.predict(obs, episode_start=True)[0], bf16)
