@@ -740,7 +740,8 @@ def test_runs_labelled_by_another_teacher_get_their_own_rows(tmp_path):
 
 @pytest.mark.parametrize("results, table", [("results.jsonl", "RESULTS.md"),
                                             ("results-xeon.jsonl", "RESULTS-xeon.md"),
-                                            ("results-epyc2.jsonl", "RESULTS-epyc2.md")])
+                                            ("results-epyc2.jsonl", "RESULTS-epyc2.md"),
+                                            ("results-epyc3.jsonl", "RESULTS-epyc3.md")])
 def test_the_committed_tables_are_what_the_harness_writes_from_the_committed_rows(
         results, table, tmp_path):
     committed = (BENCHMARKS / table).read_text()
