@@ -228,16 +228,11 @@ def invocation() -> str:
 
 
 def machine(device: str = "cpu") -> str:
-    """The CPU's model name and core count, and the GPU's name when runs train on CUDA."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    where = f"{cpu}, {os.cpu_count()} cores"
+    """The CPU (model, family, vector and matrix units) and core count, and the GPU's name
+    when runs train on CUDA."""
+    from oppo_sb.device import cpu_description
+
+    where = f"{cpu_description()}, {os.cpu_count()} cores"
     if device == "cuda":
         import torch
 

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import resource
 import statistics
 import subprocess
@@ -31,7 +30,6 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from functools import partial
-from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -43,7 +41,13 @@ from torch.utils.flop_counter import FlopCounterMode
 from oppo_sb import OPPO, OPPOConfig, PreferenceSet, TrajectoryDataset, scripted_preferences
 from oppo_sb import nets as nets_module
 from oppo_sb import oppo as oppo_module
-from oppo_sb.device import acting_precision, native_bf16, resolve_device, resolve_precision
+from oppo_sb.device import (
+    acting_precision,
+    cpu_description,
+    native_bf16,
+    resolve_device,
+    resolve_precision,
+)
 
 OBS_DIM, ACT_DIM = 11, 3
 PRESETS: dict[str, dict[str, Any]] = {"paper": {}, "cpu": {"embed_dim": 64, "n_layer": 2}}
@@ -134,16 +138,6 @@ def alternating(fast: Callable[[], float], base: Callable[[], float], rounds: in
     return statistics.median(a), statistics.median(b)
 
 
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.partition(":")[2].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
-
-
 def acting_latency(model: OPPO, n_envs: int, reps: int) -> float:
     rng = np.random.default_rng(0)
     obs = rng.normal(size=(n_envs, OBS_DIM)).astype(np.float32)
@@ -211,8 +205,8 @@ def main() -> None:
     if device.type == "cuda":
         where = f"{torch.cuda.get_device_name(device)} (CUDA {torch.version.cuda})"
     else:
-        where = (f"{cpu_name()}, {torch.get_num_threads()} threads, bf16 in hardware (AMX or "
-                 f"AVX512-BF16): {'yes' if native_bf16(device) else 'no'}")
+        where = (f"{cpu_description()}, {torch.get_num_threads()} threads, bf16 in hardware "
+                 f"(AMX or AVX512-BF16): {'yes' if native_bf16(device) else 'no'}")
     print(f"torch {torch.__version__} on {where}; preset {args.preset}; auto picks {auto}")
     precisions = ["fp32", "bf16"] if native_bf16(device) else ["fp32"]
     size = 8192 if device.type == "cuda" else 2048

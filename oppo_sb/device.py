@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import platform
 from contextlib import AbstractContextManager, nullcontext
 from pathlib import Path
 
@@ -37,15 +38,39 @@ def resolve_device(name: str | torch.device) -> torch.device:
 
 
 @functools.cache
-def _cpu_flags() -> frozenset[str]:
+def _cpuinfo() -> dict[str, str]:
+    """The first processor's fields in /proc/cpuinfo (empty where there is none)."""
     try:
         text = Path("/proc/cpuinfo").read_text()
     except OSError:
-        return frozenset()
+        return {}
+    fields: dict[str, str] = {}
     for line in text.splitlines():
-        if line.startswith("flags"):
-            return frozenset(line.partition(":")[2].split())
-    return frozenset()
+        if not line.strip():
+            break
+        key, _, value = line.partition(":")
+        fields[key.strip()] = value.strip()
+    return fields
+
+
+def _cpu_flags() -> frozenset[str]:
+    return frozenset(_cpuinfo().get("flags", "").split())
+
+
+_ISA = (("avx2", "AVX2"), ("avx512f", "AVX-512"), ("avx512_bf16", "AVX512-BF16"),
+        ("amx_bf16", "AMX"))
+
+
+def cpu_description() -> str:
+    """The CPU as figures should name it: model, family and the vector and matrix units that
+    decide its speed here, e.g. ``"AMD EPYC (CPU family 25; AVX2, AVX-512, AVX512-BF16)"``."""
+    info = _cpuinfo()
+    model = info.get("model name") or platform.processor() or platform.machine()
+    flags = _cpu_flags()
+    units = [name for flag, name in _ISA if flag in flags]
+    details = ([f"CPU family {info['cpu family']}"] if "cpu family" in info else []) + \
+        ([", ".join(units)] if units else [])
+    return f"{model} ({'; '.join(details)})" if details else model
 
 
 def native_bf16(device: torch.device) -> bool:

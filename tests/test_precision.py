@@ -29,6 +29,15 @@ def test_auto_picks_bf16_only_where_the_cpu_has_it(monkeypatch, flags, expected)
     assert resolve_precision("fp32", CPU) == "fp32"
 
 
+@pytest.mark.parametrize(("flags", "expected"), [
+    ("fpu avx2 avx512f avx512_bf16", "AMD EPYC (CPU family 25; AVX2, AVX-512, AVX512-BF16)"),
+    ("fpu avx2", "AMD EPYC (CPU family 25; AVX2)"), ("fpu", "AMD EPYC (CPU family 25)")])
+def test_the_cpu_is_named_by_model_family_and_units(monkeypatch, flags, expected):
+    info = {"processor": "0", "model name": "AMD EPYC", "cpu family": "25", "flags": flags}
+    monkeypatch.setattr(oppo_sb.device, "_cpuinfo", lambda: info)
+    assert oppo_sb.device.cpu_description() == expected
+
+
 def test_bf16_without_hardware_support_is_one_line_naming_auto(monkeypatch):
     monkeypatch.setattr(oppo_sb.device, "_cpu_flags", lambda: frozenset({"avx2"}))
     with pytest.raises(OPPOError, match="no AMX or AVX512-BF16.*precision='auto'"):
