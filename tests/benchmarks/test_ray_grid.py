@@ -80,7 +80,8 @@ def grid(tmp_path, monkeypatch, seeds, behaviour=None, address=None, scheduler="
         methods="bc", datasets="hopper-medium", labels="1000", variant=None,
         seeds=",".join(map(str, seeds)), steps=10, preset="cpu", segment_len=20, horizon=None,
         threads=1, checkpoint_every=0, track_best=False, results=results, jobs=2,
-        scheduler=scheduler, address=address, gpus_per_run=0.0, device="cpu")
+        scheduler=scheduler, address=address, gpus_per_run=0.0, device="cpu",
+        precision="auto")
     return args, results, log
 
 
