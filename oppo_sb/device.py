@@ -124,5 +124,5 @@ def autocast(device: torch.device, precision: str) -> AbstractContextManager[Non
     return torch.autocast(device.type, dtype=torch.bfloat16)
 
 
-__all__ = ["BF16_ACTING_MIN_WORK", "PRECISIONS", "acting_precision", "autocast", "native_bf16",
-           "resolve_device", "resolve_precision"]
+__all__ = ["BF16_ACTING_MIN_WORK", "PRECISIONS", "acting_precision", "autocast", "cpu_description",
+           "native_bf16", "resolve_device", "resolve_precision"]
