@@ -106,10 +106,11 @@ class TrajectoryDataset:
 
     @classmethod
     def from_minari(cls, dataset: Any) -> TrajectoryDataset:
-        """Read a ``minari.MinariDataset`` (see :func:`oppo_sb.minari_io.read_minari`)."""
-        from oppo_sb.minari_io import read_minari
+        """Read a ``minari.MinariDataset`` or a Minari id (``"mujoco/hopper/medium-v0"``, an
+        alias such as ``"hopper-medium"``; local store first, then Minari's download)."""
+        from oppo_sb.minari_io import as_trajectory_dataset
 
-        return read_minari(dataset)
+        return as_trajectory_dataset(dataset)
 
     @property
     def num_episodes(self) -> int:

@@ -35,7 +35,12 @@ def test_builds_three_minari_datasets(built):
     metadata = medium.storage.metadata
     assert medium.total_steps >= 400 and metadata["ref_max_score"] == -9.0
     assert metadata["ref_min_score"] == -38.0 and "Recipe" in metadata["description"]
-    TrajectoryDataset.from_minari(medium)
+    read = TrajectoryDataset.from_minari(medium)
+    by_id = TrajectoryDataset.from_minari("oppo-sb/pointgoal/medium-v0")  # an id reads the same
+    assert by_id.num_steps == read.num_steps == medium.total_steps
+    np.testing.assert_array_equal(by_id.actions, read.actions)
+    with pytest.raises(OPPOError, match="pass a minari.MinariDataset"):
+        TrajectoryDataset.from_minari(3)
 
 
 def test_stops_once_the_policy_is_medium(built):
