@@ -138,6 +138,19 @@ def _load_config(path: Path | None, overrides: dict[str, Any],
 
 
 # --------------------------------------------------------------------------------- helpers
+def _dataset_option() -> Any:
+    return typer.Option(None, "--dataset", "-d", help="The dataset as an option, as train "
+                        "takes it (either form).")
+
+
+def _one_dataset(positional: str | None, option: str | None, command: str) -> str | None:
+    """The dataset given positionally or with --dataset (train's form); both must agree."""
+    if positional is not None and option is not None and positional != option:
+        raise OPPOError(f"two datasets given ({positional!r} and --dataset {option!r}); "
+                        f"give one: oppo-sb {command} --dataset minari:<id>")
+    return positional if positional is not None else option
+
+
 def _dataset(spec: str) -> Any:
     from oppo_sb.minari_io import as_trajectory_dataset
 
@@ -368,7 +381,8 @@ def evaluate(
 @app.command()
 @friendly
 def label(
-    dataset: str = typer.Argument(..., help="Minari id (minari:<id> or alias)."),
+    dataset: str = typer.Argument(None, help="Minari id (minari:<id> or alias)."),
+    dataset_option: str = _dataset_option(),
     output: Path = typer.Option(..., "--output", "-o", help="Folder (or .zip) to write."),
     queries: int = typer.Option(1000, help="Number of labelled pairs."),
     segment_len: int = typer.Option(None, help="Steps per segment (default: OPPOConfig's "
@@ -385,6 +399,9 @@ def label(
     """Label segment pairs with a scripted teacher (true returns) as an oppo-prefs set."""
     from oppo_sb.preferences import check_set_output, scripted_preferences
 
+    dataset = _one_dataset(dataset, dataset_option, "label")
+    if dataset is None:
+        raise OPPOError("label needs a dataset: oppo-sb label minari:<id> -o prefs/")
     segment_len = OPPOConfig().context_len if segment_len is None else segment_len
     _check_counts(("--queries", queries, 1), ("--segment-len", segment_len, 1),
                   ("--seed", seed, 0), ("--horizon", 1 if horizon is None else horizon, 1))
@@ -402,6 +419,7 @@ def label(
 @friendly
 def annotate(
     dataset: str = typer.Argument(None, help="Minari id (minari:<id> or alias)."),
+    dataset_option: str = _dataset_option(),
     output: Path = typer.Option(None, "--output", "-o", help="The set's folder: made when "
                                 "new, continued when it exists."),
     queries: int = typer.Option(100, help="Number of segment pairs to ask about."),
@@ -418,6 +436,7 @@ def annotate(
                                 "exit."),
 ) -> None:
     """Label segment pairs yourself in a browser; every answer is saved as it is given."""
+    dataset = _one_dataset(dataset, dataset_option, "annotate")
     if report is not None:
         return _annotation_report(report, dataset)
     import getpass
@@ -577,7 +596,8 @@ app.command("convert", hidden=True)(import_labels)  # its first name, kept for o
 @app.command()
 @friendly
 def relabel(
-    dataset: str = typer.Argument(..., help="Minari id (minari:<id> or alias) to relabel."),
+    dataset: str = typer.Argument(None, help="Minari id (minari:<id> or alias) to relabel."),
+    dataset_option: str = _dataset_option(),
     preferences: Path = typer.Option(None, "--preferences", "-p", help="Train a reward model "
                                      "on this oppo-prefs set."),
     reward_model: Path = typer.Option(None, "--reward-model", "-m", help="Use this trained "
@@ -598,6 +618,9 @@ def relabel(
     the dataset whose rewards are the learned ones, for any offline RL library."""
     from oppo_sb.reward import SCALINGS, RewardModel, relabel_with_preferences
 
+    dataset = _one_dataset(dataset, dataset_option, "relabel")
+    if dataset is None:
+        raise OPPOError("relabel needs a dataset: oppo-sb relabel minari:<id> -p prefs/")
     if (preferences is None) == (reward_model is None):
         raise OPPOError("give either --preferences (train a reward model) or --reward-model "
                         "(use a trained one)")

@@ -134,6 +134,11 @@ def test_label_writes_a_valid_set(tmp_path, store):
                  "--horizon", "25", "-o", tmp_path / "h.zip")
     assert out.exit_code == 0, out.output
     assert PreferenceSet.load(tmp_path / "h.zip").metadata["teacher"]["horizon"] == 25
+    # train's --dataset form works here too, and writes the same set as the positional one
+    out = invoke("label", "--dataset", "minari:pointgoal-medium", "--queries", "30",
+                 "--segment-len", "4", "--mistake-rate", "0.5", "-o", tmp_path / "d.zip")
+    assert out.exit_code == 0, out.output
+    np.testing.assert_array_equal(PreferenceSet.load(tmp_path / "d.zip")["y"], prefs["y"])
 
 
 def test_relabel_trains_a_reward_model_then_reuses_it(tmp_path, store):
