@@ -53,16 +53,18 @@ class SelfAttention(nn.Module):
         self.resid_dropout = BitDropout(dropout)
 
     def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None, causal: bool,
-                query: int | None = None) -> torch.Tensor:
-        """x (B,N,D); attn_mask (B,1,N,N) bool or None; ``query`` keeps one query row."""
+                query: slice | None = None) -> torch.Tensor:
+        """x (B,N,D); attn_mask (B,1,N,N) bool or None; ``query`` keeps those query rows
+        (keys and values stay every position's)."""
         B, N, D = x.shape
         q, k, v = self.qkv(x).view(B, N, 3, self.n_head, D // self.n_head).permute(2, 0, 3, 1, 4)
         if query is not None:
-            q = q[:, :, query:query + 1]
+            q = q[:, :, query]
             if attn_mask is None and causal:
-                attn_mask = (torch.arange(N, device=x.device) <= query).unsqueeze(0)
+                keys = torch.arange(N, device=x.device)
+                attn_mask = keys[query, None] >= keys  # (rows, N)
             elif attn_mask is not None:
-                attn_mask = attn_mask[:, :, query:query + 1]
+                attn_mask = attn_mask[:, :, query]
             causal = False
         if self.training and self.dropout > 0:
             y = self._attend_with_dropout(q, k, v, attn_mask, causal)
@@ -99,9 +101,9 @@ class Block(nn.Module):
         )
 
     def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None, causal: bool,
-                query: int | None = None) -> torch.Tensor:
+                query: slice | None = None) -> torch.Tensor:
         h = self.attn(self.ln1(x), attn_mask, causal, query)
-        x = (x if query is None else x[:, query:query + 1]) + h
+        x = (x if query is None else x[:, query]) + h
         return x + self.mlp(self.ln2(x))
 
 
@@ -117,9 +119,10 @@ class Transformer(nn.Module):
         self.ln_f = nn.LayerNorm(dim)
 
     def forward(self, x: torch.Tensor, valid: torch.Tensor | None = None,
-                query: int | None = None) -> torch.Tensor:
+                query: slice | None = None) -> torch.Tensor:
         """x: (B, N, D) tokens; valid: (B, N) bool or None when nothing is padded.
-        With ``query`` the last block computes that one position only: (B, 1, D)."""
+        With ``query`` (a slice of positions) the last block computes those positions only,
+        (B, rows, D): what a reader of some outputs needs, at a fraction of the work."""
         attn_mask = None
         if valid is not None:
             allowed = attendable(valid)[:, None]
@@ -238,10 +241,9 @@ class ContextPolicy(nn.Module):
         ctx = self.context(z).unsqueeze(1).expand(B, T, -1)
         x = _interleave(ctx + time, e.state(states) + time, e.action(actions) + time)
         valid = None if mask is None else mask.repeat_interleave(3, dim=1)
-        if last_only:
-            state_tokens = self.body(e.drop(e.ln(x)), valid, query=3 * T - 2)
-        else:
-            state_tokens = self.body(e.drop(e.ln(x)), valid).view(B, T, 3, -1)[:, :, 1]
+        # Only the state tokens' outputs are read: the last block computes those rows alone.
+        query = slice(3 * T - 2, 3 * T - 1) if last_only else slice(1, None, 3)
+        state_tokens = self.body(e.drop(e.ln(x)), valid, query=query)
         return torch.tanh(self.head(state_tokens).float()) * self.action_scale + self.action_bias
 
     @torch.inference_mode()

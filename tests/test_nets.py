@@ -90,6 +90,37 @@ def test_last_only_equals_the_full_forward():
                           atol=1e-6)
 
 
+@pytest.mark.parametrize("training", [False, True])
+def test_the_last_block_on_state_tokens_alone_equals_the_whole_block(training):
+    """The policy's last block computes only the rows it reads (the state tokens): the same
+    actions and gradients as computing every token and selecting, padded or not, in training
+    (the explicit attention path, through a dropout too small to drop) and in eval mode."""
+    cfg = dataclasses.replace(CFG, dropout=1e-9)
+    pol = ContextPolicy(5, 2, cfg, -torch.ones(2), torch.ones(2)).train(training)
+    s, a, t, m = _inputs()
+    m[0, :3] = False
+    z = torch.randn(3, 4)
+    whole = pol.body.forward
+
+    def every_token_then_select(x, valid=None, query=None):
+        return whole(x, valid)[:, query]
+
+    for mask in (m, None):
+        for last_only in (False, True):
+            fast = pol(s, a, z, t, mask, last_only=last_only)
+            grads = torch.autograd.grad(fast.square().sum(), list(pol.parameters()))
+            pol.body.forward = every_token_then_select
+            try:
+                slow = pol(s, a, z, t, mask, last_only=last_only)
+                slow_grads = torch.autograd.grad(slow.square().sum(), list(pol.parameters()))
+            finally:
+                del pol.body.forward
+            assert fast.shape == slow.shape == (3, 1 if last_only else 6, 2)
+            assert torch.allclose(fast, slow, atol=1e-6)
+            for g, h in zip(grads, slow_grads, strict=True):
+                assert torch.allclose(g, h, atol=1e-5)
+
+
 def test_dropout_drops_the_requested_share_and_keeps_the_mean():
     from oppo_sb.nets import dropout
     x = torch.ones(200_000)
