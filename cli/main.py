@@ -143,12 +143,17 @@ def _dataset_option() -> Any:
                         "takes it (either form).")
 
 
-def _one_dataset(positional: str | None, option: str | None, command: str) -> str | None:
-    """The dataset given positionally or with --dataset (train's form); both must agree."""
+def _one_dataset(positional: str | None, option: str | None, command: str,
+                 usage: str | None = None) -> str | None:
+    """The dataset given positionally or with --dataset (train's form); both must agree.
+    With ``usage`` (the command's arguments after the dataset) one of them is required."""
     if positional is not None and option is not None and positional != option:
         raise OPPOError(f"two datasets given ({positional!r} and --dataset {option!r}); "
                         f"give one: oppo-sb {command} --dataset minari:<id>")
-    return positional if positional is not None else option
+    dataset = positional if positional is not None else option
+    if dataset is None and usage is not None:
+        raise OPPOError(f"{command} needs a dataset: oppo-sb {command} minari:<id> {usage}")
+    return dataset
 
 
 def _dataset(spec: str) -> Any:
@@ -399,9 +404,7 @@ def label(
     """Label segment pairs with a scripted teacher (true returns) as an oppo-prefs set."""
     from oppo_sb.preferences import check_set_output, scripted_preferences
 
-    dataset = _one_dataset(dataset, dataset_option, "label")
-    if dataset is None:
-        raise OPPOError("label needs a dataset: oppo-sb label minari:<id> -o prefs/")
+    dataset = _one_dataset(dataset, dataset_option, "label", "-o prefs/")
     segment_len = OPPOConfig().context_len if segment_len is None else segment_len
     _check_counts(("--queries", queries, 1), ("--segment-len", segment_len, 1),
                   ("--seed", seed, 0), ("--horizon", 1 if horizon is None else horizon, 1))
@@ -618,9 +621,7 @@ def relabel(
     the dataset whose rewards are the learned ones, for any offline RL library."""
     from oppo_sb.reward import SCALINGS, RewardModel, relabel_with_preferences
 
-    dataset = _one_dataset(dataset, dataset_option, "relabel")
-    if dataset is None:
-        raise OPPOError("relabel needs a dataset: oppo-sb relabel minari:<id> -p prefs/")
+    dataset = _one_dataset(dataset, dataset_option, "relabel", "-p prefs/")
     if (preferences is None) == (reward_model is None):
         raise OPPOError("give either --preferences (train a reward model) or --reward-model "
                         "(use a trained one)")
