@@ -16,6 +16,7 @@ from gymnasium.envs.registration import EnvSpec
 
 from oppo_sb.data import TrajectoryDataset
 from oppo_sb.errors import OPPOError
+from oppo_sb.spaces import flat_box, flatten, is_flat, steps_in
 
 LOCAL_NAMESPACE = "oppo-sb"
 """Namespace of datasets built by ``oppo_sb.envs`` (never an official remote id)."""
@@ -159,22 +160,32 @@ def as_trajectory_dataset(dataset: Any) -> TrajectoryDataset:
                     "minari.MinariDataset, a Minari id string or a TrajectoryDataset")
 
 
+def episode_observations(space: gym.spaces.Space[Any], episode: Any) -> np.ndarray:
+    """A Minari episode's T+1 observations as (T+1, S) flat arrays (structured spaces, such
+    as the mazes' Dict, flattened as ``gymnasium.spaces.flatten`` does)."""
+    if is_flat(space):
+        return np.asarray(episode.observations)
+    return flatten(space, episode.observations, batched=True)[0]
+
+
 def read_minari(dataset: Any) -> TrajectoryDataset:
-    """Read a ``minari.MinariDataset``; its T+1 observations are aligned as ``obs[:-1]``."""
+    """Read a ``minari.MinariDataset``; its T+1 observations are aligned as ``obs[:-1]``.
+    The dataset keeps the Minari observation space (Dict observations stay a Dict space)
+    and holds the observations flattened."""
     obs_space, act_space = dataset.observation_space, dataset.action_space
     if not isinstance(act_space, gym.spaces.Box) or len(act_space.shape) != 1:
         raise OPPOError(f"OPPO needs continuous actions (a 1-D Box), the dataset has "
                         f"{act_space}; discrete or structured actions are not supported")
-    if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
-        raise OPPOError(f"OPPO needs flat Box observations, the dataset has {obs_space}; "
-                        "record it through gymnasium.wrappers.FlattenObservation")
+    flat_box(obs_space)  # a space OPPO cannot flatten is refused before any reading
     observations, actions, rewards, ids = [], [], [], []
     try:
         for episode in dataset.iterate_episodes():
-            observations.append(np.asarray(episode.observations)[:-1])
+            observations.append(episode_observations(obs_space, episode)[:-1])
             actions.append(np.asarray(episode.actions))
             rewards.append(np.asarray(episode.rewards))
             ids.append(int(episode.id))
+    except OPPOError:
+        raise
     except (OSError, KeyError, ValueError) as exc:  # h5py reports damage as these
         raise OPPOError(f"dataset {dataset.id!r} cannot be read ({type(exc).__name__}: "
                         f"{str(exc).splitlines()[0][:80]}); its files are damaged: delete "
@@ -236,13 +247,15 @@ def write_minari(dataset_id: str, observations: Sequence[np.ndarray],
                  **metadata: Any) -> Any:
     """Store episodes as a local Minari dataset and return it.
 
-    :param observations: per episode (T+1, S), the reset observation first (Minari's layout)
+    :param observations: per episode (T+1, S), the reset observation first (Minari's layout),
+        or for a structured space a dict (tuple) of (T+1, ...) arrays, kept as they are
     :param actions: per episode (T, A)
     :param rewards: per episode (T,)
     :param env: env id, ``EnvSpec`` or env (recorded so ``recover_environment`` works)
     :param terminations: per episode (T,) bool; default: never terminated, truncated at the end
     :param spaces: (observation, action) spaces; given with an env id, the env is recorded
-        by its registered spec without being built (its dependencies may be absent)
+        by its registered spec without being built (its dependencies may be absent); with
+        ``env=None``, the dataset records these spaces and no env
     :param metadata: passed to ``minari.create_dataset_from_buffers`` (ref scores, author...)
     """
     import minari
@@ -252,18 +265,21 @@ def write_minari(dataset_id: str, observations: Sequence[np.ndarray],
     buffers = []
     for k, (obs, act, rew) in enumerate(zip(observations, actions, rewards, strict=True)):
         steps = len(act)
-        if len(obs) != steps + 1 or len(rew) != steps:
+        structured = isinstance(obs, dict | tuple)
+        if (steps_in(obs) if structured else len(obs)) != steps + 1 or len(rew) != steps:
             raise OPPOError(f"episode {k}: need T+1 observations and T rewards for T actions")
         term = np.zeros(steps, bool) if terminations is None else np.asarray(terminations[k])
         trunc = np.zeros(steps, bool)
         if not term[-1]:
             trunc[-1] = True
         buffers.append(EpisodeBuffer(
-            id=k, observations=np.asarray(obs, np.float32), actions=np.asarray(act, np.float32),
-            rewards=np.asarray(rew, np.float64).tolist(), terminations=term.tolist(),
-            truncations=trunc.tolist()))
+            id=k, observations=obs if structured else np.asarray(obs, np.float32),
+            actions=np.asarray(act, np.float32), rewards=np.asarray(rew, np.float64).tolist(),
+            terminations=term.tolist(), truncations=trunc.tolist()))
     if spaces is not None and isinstance(env, (str, EnvSpec)):
         env = _Described(gym.spec(env) if isinstance(env, str) else env, *spaces)
+    elif spaces is not None and env is None:
+        metadata.update(observation_space=spaces[0], action_space=spaces[1])
     with warnings.catch_warnings():
         # Minari recommends author, permalink and eval env; their absence is not an error.
         warnings.filterwarnings("ignore", message=".* is set to None", category=UserWarning)

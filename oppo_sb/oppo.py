@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,14 +34,16 @@ from oppo_sb.config import OPPOConfig
 from oppo_sb.data import Batch, TrajectoryDataset
 from oppo_sb.device import acting_precision, autocast, resolve_device, resolve_precision
 from oppo_sb.errors import OPPOError
-from oppo_sb.history import ContextBuffer
+from oppo_sb.history import HISTORY_KEYS, ContextBuffer
 from oppo_sb.minari_io import as_trajectory_dataset
 from oppo_sb.nets import ContextPolicy, HindsightEncoder, acting_forward
 from oppo_sb.preferences import PreferenceSet, as_preference_set
 from oppo_sb.save_util import Field, apply_fields, dump_fields, read_declared, write_model
+from oppo_sb.spaces import flat_box, flatten, is_flat
 
 FILE_FIELDS = (
     Field("config", "config"), Field("observation_space", "box"),
+    Field("env_observation_space", "space"),
     Field("action_space", "box"), Field("seed", "seed"),
     Field("state_mean", "numbers", size="observation_space"),
     Field("state_std", "positive", size="observation_space"),
@@ -49,7 +51,8 @@ FILE_FIELDS = (
     Field("dataset_id", "text"), Field("env_id", "text"), Field("ref_scores", "pair"),
     Field("rng_state", "rng", "_rng"), Field("trained_precision", "precision"))
 """What a model file's ``data`` holds besides its format version (save and load use it)."""
-CONSTRUCTOR_FIELDS = ("config", "observation_space", "action_space", "seed")
+CONSTRUCTOR_FIELDS = ("config", "observation_space", "env_observation_space", "action_space",
+                      "seed")
 PENDING_CALLS = 8
 """Stateless predict calls whose state may still come back as an explicit-state loop's."""
 HELD_OUT_EVAL_PAIRS = 512
@@ -117,7 +120,11 @@ class OPPO:
     """OPPO with the stable-baselines3 model interface.
 
     :param env: a gymnasium env or VecEnv (used for ``get_env`` and evaluation callbacks), or
-        an observation space, in which case ``action_space`` is required
+        an observation space, in which case ``action_space`` is required. Observations may be
+        structured (Dict, Tuple, a Box of any shape, Discrete; e.g. Minari's mazes): the
+        networks read them flattened as ``gymnasium.spaces.flatten`` does
+        (``observation_space``, the flat Box) and ``predict`` takes them as the env returns
+        them (``env_observation_space``)
     :param action_space: the action space when ``env`` is a space
     :param config: hyperparameters; keyword ``overrides`` replace single fields
     :param seed: seeds network initialisation, sampling and dropout (same seed, same weights)
@@ -154,10 +161,12 @@ class OPPO:
             self.env = _as_vec_env(env)
             observation_space, action_space = self.env.observation_space, self.env.action_space
         observation_space = ContextBuffer.step_space(observation_space)
-        for name, space in (("observation", observation_space), ("action", action_space)):
-            if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
-                raise OPPOError(f"OPPO needs a flat Box {name} space, got {space}")
-        assert isinstance(observation_space, gym.spaces.Box)
+        if not is_flat(action_space):
+            raise OPPOError(f"OPPO needs a flat Box action space, got {action_space}")
+        self.env_observation_space = None if is_flat(observation_space) else observation_space
+        """The env's structured observation space (Dict, Tuple, ...) that ``predict``
+        flattens, or None when the env's observations are flat already."""
+        observation_space = flat_box(observation_space)
         assert isinstance(action_space, gym.spaces.Box)
         if not (np.isfinite(action_space.low).all() and np.isfinite(action_space.high).all()):
             raise OPPOError("OPPO needs a bounded action space (finite low and high); rescale "
@@ -239,7 +248,8 @@ class OPPO:
 
     def set_env(self, env: Any) -> None:
         vec = _as_vec_env(env)
-        if ContextBuffer.step_space(vec.observation_space).shape != self.observation_space.shape \
+        if flat_box(ContextBuffer.step_space(vec.observation_space)).shape \
+                != self.observation_space.shape \
                 or vec.action_space.shape != self.action_space.shape:
             raise OPPOError("the env's spaces differ from the model's")
         self.env = vec
@@ -549,7 +559,9 @@ class OPPO:
                 episode_start: Any = None, deterministic: bool = True,
                 context: np.ndarray | None = None) -> tuple[np.ndarray, tuple[np.ndarray, ...]
                                                             | None]:
-        """Action for one observation (S,) or a VecEnv batch (N, S), as SB3's ``predict``.
+        """Action for one observation (S,) or a VecEnv batch (N, S), as SB3's ``predict``;
+        with a structured ``env_observation_space``, one observation or a batch of it (a dict
+        of (N, ...) arrays for a Dict space) as the env or VecEnv returns it.
 
         The policy acts on the last K steps. With ``state`` (arrays: observations, actions,
         timesteps, lengths, as returned by the previous call) that history is the caller's
@@ -562,18 +574,23 @@ class OPPO:
         longer). Observations from ``HistoryWrapper`` carry their own history and return
         ``state=None``. The policy is deterministic, so ``deterministic`` changes nothing.
         """
-        if isinstance(observation, dict):
+        if isinstance(observation, Mapping) and (self.env_observation_space is None
+                                                 or set(HISTORY_KEYS) <= set(observation)):
             return self._predict_history(observation, context), None
         obs_dim = self.observation_space.shape[0]
-        try:
-            obs = np.asarray(observation, dtype=np.float32)
-        except (TypeError, ValueError):
-            raise OPPOError(f"observation must be numbers of shape ({obs_dim},) or (n_envs, "
-                            f"{obs_dim}), got {type(observation).__name__}") from None
-        single = obs.ndim == 1
-        if obs.shape[-1:] != (obs_dim,) or obs.ndim not in (1, 2) or obs.size == 0:
-            raise OPPOError(f"observation has shape {obs.shape}; expected ({obs_dim},) or "
-                            f"(n_envs, {obs_dim})")
+        if self.env_observation_space is not None:
+            obs, single = flatten(self.env_observation_space, observation)
+        else:
+            try:
+                obs = np.asarray(observation, dtype=np.float32)
+            except (TypeError, ValueError):
+                raise OPPOError(f"observation must be numbers of shape ({obs_dim},) or "
+                                f"(n_envs, {obs_dim}), got {type(observation).__name__}"
+                                ) from None
+            single = obs.ndim == 1
+            if obs.shape[-1:] != (obs_dim,) or obs.ndim not in (1, 2) or obs.size == 0:
+                raise OPPOError(f"observation has shape {obs.shape}; expected ({obs_dim},) or "
+                                f"(n_envs, {obs_dim})")
         if not np.isfinite(obs).all():  # before any history changes
             raise OPPOError("observation contains NaN or inf")
         obs = obs.reshape(-1, obs_dim)
@@ -704,7 +721,14 @@ class OPPO:
         """Read a model written by :meth:`save` (no pickle is involved). ``device`` and
         ``precision`` are chosen for this machine, whatever the model was trained with."""
         values, weights, optimizer, source = read_declared(path, FILE_FIELDS)
-        model = cls(values["observation_space"], values["action_space"], values["config"],
+        structured = values["env_observation_space"]
+        if structured is not None and (is_flat(structured) or flat_box(structured).shape
+                                       != values["observation_space"].shape):
+            raise OPPOError(f"{source}: field env_observation_space does not flatten to "
+                            "observation_space; the file is damaged or was not written by "
+                            "oppo-sb")
+        model = cls(structured or values["observation_space"], values["action_space"],
+                    values["config"],
                     seed=values["seed"], device=device, precision=precision, **kwargs)
         try:
             model.encoder.load_state_dict(_strip("encoder.", weights))

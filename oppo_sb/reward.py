@@ -24,6 +24,7 @@ from oppo_sb.device import resolve_device
 from oppo_sb.errors import OPPOError
 from oppo_sb.minari_io import (
     as_trajectory_dataset,
+    episode_observations,
     load_minari,
     minari_env_spec,
     minari_ref_scores,
@@ -205,7 +206,8 @@ class RewardModel:
         episodes = list(source.iterate_episodes())
         if not episodes:
             raise OPPOError(f"dataset {source.id!r} has no episodes")
-        rewards = [self.predict(np.asarray(e.observations)[:-1], np.asarray(e.actions))
+        space = source.observation_space
+        rewards = [self.predict(episode_observations(space, e)[:-1], np.asarray(e.actions))
                    for e in episodes]
         flat = np.concatenate(rewards)
         if scale == "minmax":
@@ -219,8 +221,10 @@ class RewardModel:
         refs: dict[str, Any] = {} if scores is None else {
             "ref_min_score": scores[0], "ref_max_score": scores[1]}
         return write_minari(
-            output_id, [np.asarray(e.observations) for e in episodes],
+            output_id, [e.observations if isinstance(e.observations, dict | tuple)
+                        else np.asarray(e.observations) for e in episodes],
             [np.asarray(e.actions) for e in episodes], rewards, env=minari_env_spec(source),
+            spaces=(space, source.action_space),
             terminations=[np.asarray(e.terminations) for e in episodes],
             algorithm_name=meta.get("algorithm_name"), author="oppo-sb relabel",
             description=f"{source.id} with rewards from a Bradley-Terry reward model "

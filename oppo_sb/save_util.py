@@ -267,25 +267,20 @@ class ModelData:
         return value
 
     def box(self, key: str) -> gym.spaces.Box:
-        space = self.mapping(key)
-        shape, dtype = space.get("shape"), space.get("dtype")
-        if space.get("type") != "Box" or not isinstance(shape, list) or not all(
-                isinstance(n, int) and not isinstance(n, bool) and 0 < n < 2**20 for n in shape) \
-                or dtype not in ("float32", "float64"):
-            raise self._bad(key, "a Box space (type Box, a shape of positive sizes, dtype "
-                            "float32 or float64)")
-        size = int(np.prod(shape))
-        bounds = []
-        for end in ("low", "high"):
-            values = space.get(end)
-            if not isinstance(values, list) or len(values) != size or not all(
-                    (isinstance(v, int | float) and not isinstance(v, bool) and v == v)
-                    or v in ("inf", "-inf") for v in values):
-                raise self._bad(key, f"a Box space whose {end} holds {size} numbers")
-            bounds.append(np.array([float(v) for v in values], dtype=dtype).reshape(shape))
-        if (bounds[0] > bounds[1]).any():
-            raise self._bad(key, "a Box space with low <= high")
-        return gym.spaces.Box(bounds[0], bounds[1], tuple(shape), dtype=np.dtype(dtype).type)
+        try:
+            return box_from_json(self.mapping(key))
+        except ValueError as exc:
+            raise self._bad(key, str(exc)) from None
+
+    def space(self, key: str) -> gym.spaces.Space[Any] | None:
+        """A structured observation space as :func:`space_to_json` writes it, or null (also
+        when the field is absent: files written before it existed)."""
+        value = self.data.get(key)
+        try:
+            return None if value is None else space_from_json(value)
+        except ValueError:
+            raise self._bad(key, "null or a space (Box, Discrete, Dict or Tuple) as oppo-sb "
+                            "writes it") from None
 
 
 @dataclass(frozen=True)
@@ -294,7 +289,8 @@ class Field:
     :func:`dump_fields` (save) and :func:`read_fields` (load) follow the declaration.
 
     ``kind`` is the form written and checked on reading: ``integer``, ``seed``, ``dim``,
-    ``flag``, ``text``, ``precision``, ``mapping``, ``box`` (a Box space), ``config``
+    ``flag``, ``text``, ``precision``, ``mapping``, ``box`` (a Box space), ``space`` (a
+    structured observation space or null), ``config``
     (OPPOConfig), ``numbers`` / ``positive`` (``size`` names the field giving the length),
     ``pair`` (two numbers or null), ``widths`` (layer sizes), ``rng`` (a numpy Generator's
     state). ``attr`` is the attribute it comes from (default: ``name``)."""
@@ -316,6 +312,8 @@ def dump_fields(obj: Any, declared: tuple[Field, ...]) -> dict[str, Any]:
         value = getattr(obj, f.attribute)
         if f.kind == "box":
             value = box_to_json(value)
+        elif f.kind == "space":
+            value = None if value is None else space_to_json(value)
         elif f.kind == "config":
             value = value.to_dict()
         elif f.kind in ("numbers", "positive"):
@@ -339,7 +337,7 @@ def read_fields(data: dict[str, Any], declared: tuple[Field, ...], source: Path 
         "integer": reader.integer, "flag": reader.flag, "text": reader.text,
         "seed": lambda n: reader.integer(n, 2**32 - 1), "dim": lambda n: reader.integer(n, 2**20),
         "precision": lambda n: reader.text(n, ("fp32", "bf16")), "box": reader.box,
-        "widths": reader.widths}
+        "space": reader.space, "widths": reader.widths}
     for f in declared:
         if f.kind in ("numbers", "positive"):
             sized = values[f.size]
@@ -401,5 +399,80 @@ def _floats(values: np.ndarray) -> list[float | str]:
 def box_to_json(space: gym.spaces.Space[Any]) -> dict[str, Any]:
     if not isinstance(space, gym.spaces.Box):
         raise OPPOError(f"OPPO needs Box spaces, got {space}")
+    bounds = ((lambda v: v.reshape(-1).tolist()) if space.dtype.kind in "biu" else _floats)
     return {"type": "Box", "shape": list(space.shape), "dtype": str(space.dtype),
-            "low": _floats(space.low), "high": _floats(space.high)}
+            "low": bounds(space.low), "high": bounds(space.high)}
+
+
+FLOAT_DTYPES = ("float32", "float64")
+OBSERVATION_DTYPES = (*FLOAT_DTYPES, "float16", "bool", "int8", "int16", "int32", "int64",
+                      "uint8", "uint16", "uint32", "uint64")
+"""What a model's action and flat observation Box may hold; an env's own observation space
+(:func:`space_to_json`) may hold any of the second."""
+
+
+def box_from_json(space: dict[str, Any], dtypes: tuple[str, ...] = FLOAT_DTYPES
+                  ) -> gym.spaces.Box:
+    """The Box :func:`box_to_json` wrote; ValueError saying what was expected otherwise."""
+    shape, dtype = space.get("shape"), space.get("dtype")
+    if space.get("type") != "Box" or not isinstance(shape, list) or not all(
+            isinstance(n, int) and not isinstance(n, bool) and 0 < n < 2**20 for n in shape) \
+            or dtype not in dtypes:
+        raise ValueError(f"a Box space (type Box, a shape of positive sizes, dtype "
+                         f"{' or '.join(dtypes)})")
+    size = int(np.prod(shape))
+    exact = np.dtype(dtype).kind in "biu"
+    bounds = []
+    for end in ("low", "high"):
+        values = space.get(end)
+        if not isinstance(values, list) or len(values) != size or not all(
+                (isinstance(v, int) and not isinstance(v, bool)) if exact else
+                ((isinstance(v, int | float) and not isinstance(v, bool) and v == v)
+                 or v in ("inf", "-inf")) for v in values):
+            raise ValueError(f"a Box space whose {end} holds {size} numbers")
+        try:
+            bounds.append(np.array(values if exact else [float(v) for v in values],
+                                   dtype=dtype).reshape(shape))
+        except OverflowError:
+            raise ValueError(f"a Box space whose {end} fits {dtype}") from None
+    if (bounds[0] > bounds[1]).any():
+        raise ValueError("a Box space with low <= high")
+    return gym.spaces.Box(bounds[0], bounds[1], tuple(shape), dtype=np.dtype(dtype).type)
+
+
+def space_to_json(space: gym.spaces.Space[Any]) -> dict[str, Any]:
+    """A Box, Discrete, Dict or Tuple space as JSON."""
+    if isinstance(space, gym.spaces.Box):
+        return box_to_json(space)
+    if isinstance(space, gym.spaces.Discrete):
+        return {"type": "Discrete", "n": int(space.n), "start": int(space.start)}
+    if isinstance(space, gym.spaces.Dict):
+        return {"type": "Dict", "spaces": [[k, space_to_json(s)] for k, s in space.spaces.items()]}
+    if isinstance(space, gym.spaces.Tuple):
+        return {"type": "Tuple", "spaces": [space_to_json(s) for s in space.spaces]}
+    raise OPPOError(f"cannot store the space {space}; OPPO reads Box, Discrete, Dict and Tuple")
+
+
+def space_from_json(value: Any) -> gym.spaces.Space[Any]:
+    """The space :func:`space_to_json` wrote (keys keep their written order); ValueError
+    for anything else."""
+    kind = value.get("type") if isinstance(value, dict) else None
+    if kind == "Box":
+        return box_from_json(value, OBSERVATION_DTYPES)
+    if kind == "Discrete":
+        n, start = value.get("n"), value.get("start")
+        if not all(isinstance(v, int) and not isinstance(v, bool) for v in (n, start)) \
+                or not 0 < n < 2**20 or abs(start) >= 2**62:
+            raise ValueError("a Discrete space")
+        return gym.spaces.Discrete(n, start=start)
+    spaces = value.get("spaces") if isinstance(value, dict) else None
+    if kind == "Dict" and isinstance(spaces, list) and spaces and all(
+            isinstance(p, list) and len(p) == 2 and isinstance(p[0], str) for p in spaces) \
+            and len({p[0] for p in spaces}) == len(spaces):
+        space = gym.spaces.Dict()
+        for key, sub in spaces:  # set one by one: the constructor would sort the keys
+            space.spaces[key] = space_from_json(sub)
+        return space
+    if kind == "Tuple" and isinstance(spaces, list) and spaces:
+        return gym.spaces.Tuple([space_from_json(s) for s in spaces])
+    raise ValueError("a space")

@@ -94,6 +94,11 @@ def _rewrite_model(source, target, change_data=None, change_weights=None):
     (lambda d: d.update(stats_fitted="yes"), None, "stats_fitted must be true or false"),
     (lambda d: d["observation_space"].update(low=[0.0]), None, "observation_space must be"),
     (lambda d: d.update(env_id=["x"]), None, "env_id must be null or a string"),
+    (lambda d: d.update(env_observation_space={"type": "Set"}), None,
+     "env_observation_space must be null or a space"),
+    (lambda d: d.update(env_observation_space={"type": "Dict", "spaces": [
+        ["a", {**d["observation_space"], "shape": [1], "low": [0], "high": [1]}]]}), None,
+     "env_observation_space does not flatten to observation_space"),
     (lambda d: d["config"].update(alpha=-1), None, "alpha must be a finite number >= 0"),
     (lambda d: d.update(rng_state=json.loads("[" * 50 + "]" * 50)), None, "levels deep"),
     (lambda d: d.pop("seed"), None, "lacks the field 'seed'"),

@@ -121,9 +121,10 @@ def test_train_on_a_bad_set_is_exit_2_and_keeps_the_old_model(saved, tmp_path_fa
     assert sorted(p.name for p in work.iterdir()) == ["keep.zip", "p.zip"]
 
 
-MODEL_FIELDS = ["config", "observation_space", "action_space", "state_mean", "state_std",
-                "stats_fitted", "num_timesteps", "seed", "dataset_id", "env_id", "ref_scores",
-                "rng_state", "trained_precision", "format_version", "kind"]
+MODEL_FIELDS = ["config", "observation_space", "env_observation_space", "action_space",
+                "state_mean", "state_std", "stats_fitted", "num_timesteps", "seed", "dataset_id",
+                "env_id", "ref_scores", "rng_state", "trained_precision", "format_version",
+                "kind"]
 
 
 @FUZZ
