@@ -39,7 +39,7 @@ from oppo_sb.minari_io import as_trajectory_dataset
 from oppo_sb.nets import ContextPolicy, HindsightEncoder, acting_forward
 from oppo_sb.preferences import PreferenceSet, as_preference_set
 from oppo_sb.save_util import Field, apply_fields, dump_fields, read_declared, write_model
-from oppo_sb.spaces import flat_box, flatten, is_flat
+from oppo_sb.spaces import flat_box, flatten, is_flat, layout
 
 FILE_FIELDS = (
     Field("config", "config"), Field("observation_space", "box"),
@@ -247,11 +247,17 @@ class OPPO:
         return self.env
 
     def set_env(self, env: Any) -> None:
+        """Use ``env`` from now on (as SB3's): its observations (or, under
+        ``HistoryWrapper``, each step's) must be laid out as the model's, its actions sized
+        as the model's."""
         vec = _as_vec_env(env)
-        if flat_box(ContextBuffer.step_space(vec.observation_space)).shape \
-                != self.observation_space.shape \
-                or vec.action_space.shape != self.action_space.shape:
-            raise OPPOError("the env's spaces differ from the model's")
+        step = ContextBuffer.step_space(vec.observation_space)
+        own = self.observation_space if step is not vec.observation_space \
+            else self.env_observation_space or self.observation_space
+        if layout(step) != layout(own) or vec.action_space.shape != self.action_space.shape:
+            raise OPPOError(f"the env's spaces ({vec.observation_space}, {vec.action_space}) "
+                            f"differ from the model's ({own}, {self.action_space}); give an "
+                            "env like the one the model was trained for")
         self.env = vec
 
     def get_vec_normalize_env(self) -> None:

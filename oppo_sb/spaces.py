@@ -42,6 +42,13 @@ def leaves(space: gym.spaces.Space[Any], path: Path = ()) -> Iterator[tuple[Path
                         "dataset to one of those")
 
 
+def layout(space: gym.spaces.Space[Any]) -> tuple[tuple[Path, str, Any], ...]:
+    """(path, kind, shape or size) of every leaf: what two spaces must share for one's
+    observations to be read as the other's (bounds may differ)."""
+    return tuple((path, type(leaf).__name__, tuple(leaf.shape) if isinstance(
+        leaf, gym.spaces.Box) else (int(leaf.n), int(leaf.start))) for path, leaf in leaves(space))
+
+
 def flat_box(space: gym.spaces.Space[Any]) -> gym.spaces.Box:
     """The flat float32 Box a structured space flattens to (a 1-D Box is returned as is);
     a Discrete leaf becomes its one-hot block."""

@@ -108,6 +108,11 @@ def test_a_model_on_dict_observations_acts_as_the_flat_one_and_survives_save(
     np.testing.assert_allclose(loaded.predict(obs, state=None, episode_start=True)[0],
                                flat.predict(flat_obs, state=None, episode_start=True)[0],
                                atol=1e-6)
+    loaded.set_env(SplitPoint(PointGoalEnv()))
+    loaded.set_env(HistoryWrapper(SplitPoint(PointGoalEnv()), context_len=TINY.context_len))
+    for model, other in ((loaded, PointGoalEnv()), (flat, SplitPoint(PointGoalEnv()))):
+        with pytest.raises(OPPOError, match="differ from the model's"):
+            model.set_env(other)
     history = HistoryWrapper(SplitPoint(PointGoalEnv()), context_len=TINY.context_len)
     wrapped, _ = history.reset(seed=3)
     np.testing.assert_array_equal(wrapped["observation"][-1], flat_obs)
