@@ -538,7 +538,7 @@ def aim_section(results: dict[str, list[dict[str, Any]]]) -> list[str]:
     for at_least in (AIM_STEPS, None, 1):
         measured, held = count(at_least)
         where = {AIM_STEPS: f"at >= {AIM_STEPS} steps", 1: "at any budget"}.get(
-            at_least, f"at the benchmark plan's budgets ({AIM_STEPS} steps; {planned})")
+            at_least or 0, f"at the benchmark plan's budgets ({AIM_STEPS} steps; {planned})")
         missing = [d for d in AIM_DATASETS if d not in measured]
         lines += ["", f"{where.capitalize()}: OPPO >= IQL+r_psi holds on {len(held)} of "
                   f"{len(AIM_DATASETS)} datasets ({', '.join(held) or 'none'}; a dataset "

@@ -283,7 +283,7 @@ def quality_row(config: OPPOConfig, dataset: TrajectoryDataset, prefs: Preferenc
     import oppo_sb.device
 
     if emulated:
-        oppo_sb.device._cpu_flags = lambda: frozenset({"amx_bf16"})  # type: ignore[assignment]
+        oppo_sb.device._cpu_flags = lambda: frozenset({"amx_bf16"})
     if not native_bf16(torch.device(device)):
         return "HIM loss fp32 vs bf16: skipped (no bf16 here; --emulated-bf16 runs it anyway)"
     losses = {}

@@ -143,15 +143,19 @@ def _dataset_option() -> Any:
                         "takes it (either form).")
 
 
-def _one_dataset(positional: str | None, option: str | None, command: str,
-                 usage: str | None = None) -> str | None:
-    """The dataset given positionally or with --dataset (train's form); both must agree.
-    With ``usage`` (the command's arguments after the dataset) one of them is required."""
+def _one_dataset(positional: str | None, option: str | None, command: str) -> str | None:
+    """The dataset given positionally or with --dataset (train's form); both must agree."""
     if positional is not None and option is not None and positional != option:
         raise OPPOError(f"two datasets given ({positional!r} and --dataset {option!r}); "
                         f"give one: oppo-sb {command} --dataset minari:<id>")
-    dataset = positional if positional is not None else option
-    if dataset is None and usage is not None:
+    return positional if positional is not None else option
+
+
+def _required_dataset(positional: str | None, option: str | None, command: str,
+                      usage: str) -> str:
+    """:func:`_one_dataset` where one is required; ``usage``: the arguments after it."""
+    dataset = _one_dataset(positional, option, command)
+    if dataset is None:
         raise OPPOError(f"{command} needs a dataset: oppo-sb {command} minari:<id> {usage}")
     return dataset
 
@@ -404,12 +408,12 @@ def label(
     """Label segment pairs with a scripted teacher (true returns) as an oppo-prefs set."""
     from oppo_sb.preferences import check_set_output, scripted_preferences
 
-    dataset = _one_dataset(dataset, dataset_option, "label", "-o prefs/")
+    source = _required_dataset(dataset, dataset_option, "label", "-o prefs/")
     segment_len = OPPOConfig().context_len if segment_len is None else segment_len
     _check_counts(("--queries", queries, 1), ("--segment-len", segment_len, 1),
                   ("--seed", seed, 0), ("--horizon", 1 if horizon is None else horizon, 1))
     check_set_output(output, "-o")
-    data = _dataset(dataset)
+    data = _dataset(source)
     prefs = scripted_preferences(data, queries, segment_len, tie_threshold, mistake_rate,
                                  gamma, seed, horizon=horizon)
     path = prefs.save(output)
@@ -439,15 +443,15 @@ def annotate(
                                 "exit."),
 ) -> None:
     """Label segment pairs yourself in a browser; every answer is saved as it is given."""
-    dataset = _one_dataset(dataset, dataset_option, "annotate")
+    source = _one_dataset(dataset, dataset_option, "annotate")
     if report is not None:
-        return _annotation_report(report, dataset)
+        return _annotation_report(report, source)
     import getpass
 
     from oppo_sb.annotate.server import AnnotationServer
     from oppo_sb.annotate.store import AnswerStore
 
-    if dataset is None or output is None:
+    if source is None or output is None:
         raise OPPOError("annotate needs a dataset and -o: oppo-sb annotate minari:<id> -o "
                         "prefs/ (or --report prefs/)")
     segment_len = OPPOConfig().context_len if segment_len is None else segment_len
@@ -462,7 +466,7 @@ def annotate(
             annotator = getpass.getuser()
         except (KeyError, OSError):
             annotator = "annotator"
-    data = _dataset(dataset)
+    data = _dataset(source)
     new_set = not output.exists()
     store = AnswerStore(data, output, queries, segment_len, seed, annotator)
     try:
@@ -621,7 +625,7 @@ def relabel(
     the dataset whose rewards are the learned ones, for any offline RL library."""
     from oppo_sb.reward import SCALINGS, RewardModel, relabel_with_preferences
 
-    dataset = _one_dataset(dataset, dataset_option, "relabel", "-p prefs/")
+    source = _required_dataset(dataset, dataset_option, "relabel", "-p prefs/")
     if (preferences is None) == (reward_model is None):
         raise OPPOError("give either --preferences (train a reward model) or --reward-model "
                         "(use a trained one)")
@@ -641,7 +645,7 @@ def relabel(
     resolve_device(device)
     given = None if reward_model is None else RewardModel.load(reward_model, device=device)
     _, out, metrics = relabel_with_preferences(
-        dataset, preferences, output_id, reward_model=given, save_to=save_model, scale=scale,
+        source, preferences, output_id, reward_model=given, save_to=save_model, scale=scale,
         hidden=widths, seed=seed, device=device, steps=steps, batch_size=batch_size,
         learning_rate=learning_rate, progress=lambda step, m: console.print(
             f"step {step}: loss {m['loss']:.3f}, batch accuracy {m['accuracy']:.1%}"))

@@ -26,7 +26,7 @@ class HistoryWrapper(gym.Wrapper[dict[str, np.ndarray], np.ndarray, np.ndarray, 
 
     def __init__(self, env: gym.Env[Any, np.ndarray], context_len: int = 20) -> None:
         gym.utils.RecordConstructorArgs.__init__(self, context_len=context_len)
-        gym.Wrapper.__init__(self, env)  # type: ignore[misc]
+        gym.Wrapper.__init__(self, env)
         act_space = env.action_space
         if not is_flat(act_space):
             raise OPPOError(f"HistoryWrapper needs a flat Box action space, got {act_space}")

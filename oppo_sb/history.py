@@ -11,6 +11,7 @@ The buffer owns both forms the history travels in: ``predict``'s ``state`` tuple
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -91,7 +92,7 @@ class ContextBuffer:
                 "mask": self.mask[row].astype(np.int8)}
 
     @classmethod
-    def from_observation(cls, observation: dict[str, Any], context_len: int, obs_dim: int,
+    def from_observation(cls, observation: Mapping[str, Any], context_len: int, obs_dim: int,
                          act_dim: int) -> tuple[ContextBuffer, bool]:
         """A buffer from a dict observation, single (K, ...) or batched (N, K, ...); also
         says whether it was single. Its mask must mark the newest steps, as the wrapper's."""

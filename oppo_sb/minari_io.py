@@ -240,7 +240,7 @@ def check_new_id(*dataset_ids: str) -> None:
                         f"'minari delete {' '.join(taken)}' or choose another id")
 
 
-def write_minari(dataset_id: str, observations: Sequence[np.ndarray],
+def write_minari(dataset_id: str, observations: Sequence[Any],
                  actions: Sequence[np.ndarray], rewards: Sequence[np.ndarray],
                  env: Any, terminations: Sequence[np.ndarray] | None = None,
                  spaces: tuple[gym.spaces.Space[Any], gym.spaces.Space[Any]] | None = None,

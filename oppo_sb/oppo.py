@@ -275,12 +275,19 @@ class OPPO:
         self._custom_logger = True
 
     # ------------------------------------------------------------------------------ learning
-    def learn(self, dataset: Any, preferences: Any, total_steps: int = 100_000,
+    def learn(self, dataset: Any, preferences: Any, total_steps: int | None = None,
               callback: Any = None, log_interval: int = 100, tb_log_name: str = "OPPO",
-              reset_num_timesteps: bool = True, progress_bar: bool = False) -> OPPO:
+              reset_num_timesteps: bool = True, progress_bar: bool = False, *,
+              total_timesteps: int | None = None) -> OPPO:
         """Train on ``dataset`` (MinariDataset, Minari id or TrajectoryDataset) with
         ``preferences`` (an ``oppo-prefs`` path or PreferenceSet) for ``total_steps``
-        gradient steps. Callbacks see one ``on_step`` per gradient step."""
+        gradient steps (default 100,000, the paper's; ``total_timesteps``, SB3's name, is
+        taken as the same). Callbacks see one ``on_step`` per gradient step."""
+        if total_steps is not None and total_timesteps is not None \
+                and total_steps != total_timesteps:
+            raise OPPOError(f"total_steps={total_steps!r} and total_timesteps="
+                            f"{total_timesteps!r} disagree; give one of them")
+        total_steps = next((n for n in (total_steps, total_timesteps) if n is not None), 100_000)
         if isinstance(total_steps, bool) or not isinstance(total_steps, int | np.integer) \
                 or total_steps < 0:
             raise OPPOError(f"total_steps must be an integer >= 0, got {total_steps!r}")
@@ -650,7 +657,7 @@ class OPPO:
                 self.action_space.shape[0])
         return history
 
-    def _predict_history(self, observation: dict[str, Any], context: Any) -> np.ndarray:
+    def _predict_history(self, observation: Mapping[str, Any], context: Any) -> np.ndarray:
         buffer, single = ContextBuffer.from_observation(
             observation, self.config.context_len, self.observation_space.shape[0],
             self.action_space.shape[0])

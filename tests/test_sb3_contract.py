@@ -119,6 +119,15 @@ def test_continue_with_reset_num_timesteps_false(model, dataset, prefs):
     assert model.num_timesteps == 10
 
 
+def test_total_timesteps_is_taken_as_sb3_spells_it(model, dataset, prefs):
+    model.learn(dataset, prefs, total_timesteps=7, log_interval=0)
+    assert model.num_timesteps == 7
+    model.learn(dataset, prefs, total_steps=3, total_timesteps=3, log_interval=0)
+    assert model.num_timesteps == 3
+    with pytest.raises(OPPOError, match="total_steps=3 and total_timesteps=4 disagree"):
+        model.learn(dataset, prefs, total_steps=3, total_timesteps=4)
+
+
 def test_any_context_can_replace_z_star(trained):
     obs = np.zeros((3, 2), np.float32)
     base, _ = trained.predict(obs, episode_start=True)
