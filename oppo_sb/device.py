@@ -126,3 +126,20 @@ def autocast(device: torch.device, precision: str) -> AbstractContextManager[Non
 
 __all__ = ["BF16_ACTING_MIN_WORK", "PRECISIONS", "acting_precision", "autocast", "cpu_description",
            "native_bf16", "resolve_device", "resolve_precision"]
+
+
+def system_info(device: torch.device | None = None) -> dict[str, str]:
+    """Versions and hardware as a model file records them (``OPPO.load(...,
+    print_system_info=True)`` prints the saved and the current ones, as SB3 does)."""
+    import gymnasium
+    import numpy
+    import stable_baselines3
+
+    from oppo_sb import __version__
+
+    gpu = torch.cuda.get_device_name(device) if device is not None and device.type == "cuda" \
+        else "none"
+    return {"OS": platform.platform(), "Python": platform.python_version(),
+            "oppo-sb": __version__, "PyTorch": torch.__version__, "NumPy": numpy.__version__,
+            "Gymnasium": gymnasium.__version__, "Stable-Baselines3": stable_baselines3.__version__,
+            "CPU": cpu_description(), "GPU": gpu}

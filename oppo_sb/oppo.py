@@ -32,13 +32,26 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from oppo_sb import __version__
 from oppo_sb.config import OPPOConfig
 from oppo_sb.data import Batch, TrajectoryDataset
-from oppo_sb.device import acting_precision, autocast, resolve_device, resolve_precision
+from oppo_sb.device import (
+    acting_precision,
+    autocast,
+    resolve_device,
+    resolve_precision,
+    system_info,
+)
 from oppo_sb.errors import OPPOError
 from oppo_sb.history import HISTORY_KEYS, ContextBuffer
 from oppo_sb.minari_io import as_trajectory_dataset
 from oppo_sb.nets import ContextPolicy, HindsightEncoder, acting_forward
 from oppo_sb.preferences import PreferenceSet, as_preference_set
-from oppo_sb.save_util import Field, apply_fields, dump_fields, read_declared, write_model
+from oppo_sb.save_util import (
+    Field,
+    apply_fields,
+    dump_fields,
+    read_declared,
+    read_model,
+    write_model,
+)
 from oppo_sb.spaces import flat_box, flatten, is_flat, layout
 
 FILE_FIELDS = (
@@ -719,7 +732,8 @@ class OPPO:
     # ---------------------------------------------------------------------------- model files
     def save(self, path: str | Path) -> Path:
         """Write the model to a zip (``.zip`` added when the path has no suffix)."""
-        data = {"oppo_sb_version": __version__, **dump_fields(self, FILE_FIELDS)}
+        data = {"oppo_sb_version": __version__, "system_info": system_info(self.device),
+                **dump_fields(self, FILE_FIELDS)}
         weights = {**{f"encoder.{k}": v for k, v in self.encoder.state_dict().items()},
                    **{f"policy.{k}": v for k, v in self.policy.state_dict().items()},
                    "z_star": self.z_star.data}
@@ -730,10 +744,23 @@ class OPPO:
 
     @classmethod
     def load(cls, path: str | Path, env: Any = None, device: str = "auto",
-             precision: str = "auto", **kwargs: Any) -> OPPO:
+             custom_objects: dict[str, Any] | None = None, print_system_info: bool = False,
+             force_reset: bool = True, *, precision: str = "auto", **kwargs: Any) -> OPPO:
         """Read a model written by :meth:`save` (no pickle is involved). ``device`` and
-        ``precision`` are chosen for this machine, whatever the model was trained with."""
+        ``precision`` are chosen for this machine, whatever the model was trained with;
+        ``kwargs`` replace config fields (as SB3's ``load`` changes hyperparameters).
+
+        SB3's other keywords mean what they mean there: ``custom_objects`` maps fields of the
+        file's ``data`` (``observation_space``, ``action_space``, ``config``, ...) to values
+        used instead of the stored ones (names the file lacks are ignored, as SB3 ignores
+        them); ``print_system_info`` prints the versions and hardware the file was saved with
+        beside this machine's. ``force_reset`` changes nothing: ``learn`` never steps an env,
+        so there is no episode to reset."""
+        if print_system_info:
+            _print_system_info(path, resolve_device(device))
         values, weights, optimizer, source = read_declared(path, FILE_FIELDS)
+        if custom_objects:
+            values.update({k: v for k, v in custom_objects.items() if k in values})
         structured = values["env_observation_space"]
         if structured is not None and (is_flat(structured) or flat_box(structured).shape
                                        != values["observation_space"].shape):
@@ -760,6 +787,20 @@ class OPPO:
         if env is not None:
             model.set_env(env)
         return model
+
+
+def _print_system_info(path: str | Path, device: torch.device) -> None:
+    saved = read_model(path)[0].get("system_info")
+    here = system_info(device)
+    print("== CURRENT SYSTEM INFO ==")
+    for key, value in here.items():
+        print(f"- {key}: {value}")
+    print("== SAVED MODEL SYSTEM INFO ==")
+    if not isinstance(saved, dict):
+        print("- not recorded in this file")
+        return
+    for key, value in saved.items():
+        print(f"- {str(key)[:40]}: {str(value)[:200]}")
 
 
 DIVERGENCE_FIGURES = ("him_loss", "pm_loss", "norm_loss", "z_star_loss", "encoder_grad_norm",

@@ -119,6 +119,20 @@ def test_continue_with_reset_num_timesteps_false(model, dataset, prefs):
     assert model.num_timesteps == 10
 
 
+def test_load_takes_sb3s_keywords(trained, tmp_path, capsys):
+    path = trained.save(tmp_path / "m.zip")
+    wider = gym.spaces.Box(-5.0, 5.0, (2,), np.float32)
+    loaded = OPPO.load(path, custom_objects={"observation_space": wider, "lr_schedule": 0.0,
+                                             "learning_rate": 0.0}, print_system_info=True,
+                       force_reset=False)
+    assert loaded.observation_space == wider and loaded.config == trained.config
+    out = capsys.readouterr().out
+    assert "== CURRENT SYSTEM INFO ==" in out and "== SAVED MODEL SYSTEM INFO ==" in out
+    assert out.count("- PyTorch: ") == 2
+    with pytest.raises(OPPOError, match="model layout"):
+        OPPO.load(path, custom_objects={"observation_space": gym.spaces.Box(-1, 1, (3,))})
+
+
 def test_total_timesteps_is_taken_as_sb3_spells_it(model, dataset, prefs):
     model.learn(dataset, prefs, total_timesteps=7, log_interval=0)
     assert model.num_timesteps == 7
