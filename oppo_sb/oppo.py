@@ -66,6 +66,9 @@ FILE_FIELDS = (
 """What a model file's ``data`` holds besides its format version (save and load use it)."""
 CONSTRUCTOR_FIELDS = ("config", "observation_space", "env_observation_space", "action_space",
                       "seed")
+PARAMETER_OBJECTS = ("encoder", "policy", "z_star", "state_stats", "optimizer",
+                     "z_star.optimizer")
+"""What ``get_parameters`` returns and ``set_parameters`` takes, by name."""
 PENDING_CALLS = 8
 """Stateless predict calls whose state may still come back as an explicit-state loop's."""
 HELD_OUT_EVAL_PAIRS = 512
@@ -771,22 +774,84 @@ class OPPO:
                     values["config"],
                     seed=values["seed"], device=device, precision=precision, **kwargs)
         try:
-            model.encoder.load_state_dict(_strip("encoder.", weights))
-            model.policy.load_state_dict(_strip("policy.", weights))
-            model.z_star.data.copy_(weights["z_star"])
+            model._set_parameters(model._file_parameters(values, weights, optimizer), True)
             apply_fields(model, values, FILE_FIELDS, skip=CONSTRUCTOR_FIELDS)
             torch_rng = optimizer["torch_rng"]
             if torch_rng.dtype != torch.uint8 or torch_rng.shape != model._torch_rng.shape:
                 raise ValueError("torch_rng is not a torch generator state")
             model._torch_rng = torch_rng
-            _load_optimizer("encoder_policy", model.optimizer, optimizer)
-            _load_optimizer("z_star", model.z_optimizer, optimizer)
         except (KeyError, RuntimeError, ValueError, TypeError) as exc:
             raise OPPOError(f"{source} does not match this oppo-sb's model layout "
                             f"({type(exc).__name__}: {str(exc).splitlines()[0][:120]})") from None
         if env is not None:
             model.set_env(env)
         return model
+
+    def get_parameters(self) -> dict[str, dict[str, Any]]:
+        """The learned state by object, as SB3's ``get_parameters``: the ``encoder`` and
+        ``policy`` state dicts, ``z_star`` (``{"z_star": tensor}``), ``state_stats`` (the
+        normalisation the networks read their inputs under: ``state_mean``, ``state_std``)
+        and the optimizers' state dicts (``optimizer``, ``z_star.optimizer``)."""
+        return {"encoder": self.encoder.state_dict(), "policy": self.policy.state_dict(),
+                "z_star": {"z_star": self.z_star.detach().clone()},
+                "state_stats": {"state_mean": torch.from_numpy(self.state_mean.copy()),
+                                "state_std": torch.from_numpy(self.state_std.copy())},
+                "optimizer": self.optimizer.state_dict(),
+                "z_star.optimizer": self.z_optimizer.state_dict()}
+
+    def set_parameters(self, load_path_or_dict: str | Path | dict[str, Any],
+                       exact_match: bool = True) -> None:
+        """Load what :meth:`get_parameters` returned, or those objects from a model file
+        (its config, counters and spaces stay this model's), as SB3's ``set_parameters``.
+        With ``exact_match`` every object must be given; shapes must be this model's."""
+        source: Any = "the parameters"
+        if isinstance(load_path_or_dict, dict):
+            params = load_path_or_dict
+        else:
+            values, weights, optimizer, source = read_declared(load_path_or_dict, FILE_FIELDS)
+            params = self._file_parameters(values, weights, optimizer)
+        try:
+            self._set_parameters(params, exact_match)
+        except (KeyError, RuntimeError, ValueError, TypeError) as exc:
+            raise OPPOError(f"{source} do not fit this model ({type(exc).__name__}: "
+                            f"{str(exc).splitlines()[0][:120]}); give a model's "
+                            "get_parameters() of the same config and spaces") from None
+
+    def _file_parameters(self, values: dict[str, Any], weights: dict[str, torch.Tensor],
+                         optimizer: dict[str, torch.Tensor]) -> dict[str, Any]:
+        """A model file's weights and optimizer state as :meth:`get_parameters` gives them."""
+        return {"encoder": _strip("encoder.", weights), "policy": _strip("policy.", weights),
+                "z_star": {"z_star": weights["z_star"]},
+                "state_stats": {"state_mean": torch.as_tensor(values["state_mean"]),
+                                "state_std": torch.as_tensor(values["state_std"])},
+                "optimizer": _optimizer_state("encoder_policy", self.optimizer, optimizer),
+                "z_star.optimizer": _optimizer_state("z_star", self.z_optimizer, optimizer)}
+
+    def _set_parameters(self, params: dict[str, Any], exact_match: bool) -> None:
+        unknown = sorted(set(params) - set(PARAMETER_OBJECTS))
+        missing = [k for k in PARAMETER_OBJECTS if k not in params] if exact_match else []
+        if unknown or missing:
+            raise ValueError(f"unknown objects {unknown}, missing {missing} (objects: "
+                             f"{', '.join(PARAMETER_OBJECTS)})")
+        if "encoder" in params:
+            self.encoder.load_state_dict(params["encoder"])
+        if "policy" in params:
+            self.policy.load_state_dict(params["policy"])
+        if "z_star" in params:
+            self.z_star.data.copy_(torch.as_tensor(params["z_star"]["z_star"]))
+        if "state_stats" in params:
+            size = self.observation_space.shape
+            mean, std = (np.asarray(torch.as_tensor(params["state_stats"][k]).cpu(), np.float32)
+                         for k in ("state_mean", "state_std"))
+            if mean.shape != size or std.shape != size or not np.isfinite(mean).all() \
+                    or not (std > 0).all() or not np.isfinite(std).all():
+                raise ValueError(f"state_stats must be finite arrays of shape {size}, std > 0")
+            self.state_mean, self.state_std, self._stats_fitted = mean, std, True
+        for name, optimizer in (("optimizer", self.optimizer),
+                                ("z_star.optimizer", self.z_optimizer)):
+            if params.get(name) is not None:
+                optimizer.load_state_dict(params[name])
+        self.policy.weights_changed()
 
 
 def _print_system_info(path: str | Path, device: torch.device) -> None:
@@ -855,8 +920,10 @@ def _optimizer_tensors(prefix: str, optimizer: torch.optim.Optimizer) -> dict[st
     return out
 
 
-def _load_optimizer(prefix: str, optimizer: torch.optim.Optimizer,
-                    tensors: dict[str, torch.Tensor]) -> None:
+def _optimizer_state(prefix: str, optimizer: torch.optim.Optimizer,
+                     tensors: dict[str, torch.Tensor]) -> dict[str, Any] | None:
+    """The state dict a model file's ``prefix`` tensors give ``optimizer`` (None: no state,
+    as before the first step)."""
     state: dict[int, dict[str, torch.Tensor]] = {}
     for name, value in tensors.items():
         head, _, rest = name.partition(".")
@@ -864,9 +931,8 @@ def _load_optimizer(prefix: str, optimizer: torch.optim.Optimizer,
             continue
         index, _, key = rest.partition(".")
         state.setdefault(int(index), {})[key] = value
-    if state:
-        optimizer.load_state_dict({"state": state,
-                                   "param_groups": optimizer.state_dict()["param_groups"]})
+    return {"state": state, "param_groups": optimizer.state_dict()["param_groups"]} \
+        if state else None
 
 
 def _strip(prefix: str, tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

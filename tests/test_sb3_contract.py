@@ -3,6 +3,7 @@
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.logger import configure
@@ -131,6 +132,31 @@ def test_load_takes_sb3s_keywords(trained, tmp_path, capsys):
     assert out.count("- PyTorch: ") == 2
     with pytest.raises(OPPOError, match="model layout"):
         OPPO.load(path, custom_objects={"observation_space": gym.spaces.Box(-1, 1, (3,))})
+
+
+def test_get_and_set_parameters_move_a_trained_model_into_another(trained, env, tmp_path):
+    obs = np.array([[0.3, -0.2], [-0.5, 0.9]], np.float32)
+
+    def acts(model: OPPO) -> np.ndarray:
+        return model.predict(obs, state=None, episode_start=[True, True])[0]
+
+    for given in (trained.get_parameters(), trained.save(tmp_path / "m.zip")):
+        fresh = OPPO(env, config=TINY, seed=7)
+        fresh.predict(obs)  # acting state built before the weights change
+        assert not np.allclose(acts(fresh), acts(trained))
+        fresh.set_parameters(given)
+        np.testing.assert_array_equal(acts(fresh), acts(trained))
+        np.testing.assert_array_equal(fresh.state_mean, trained.state_mean)
+        moments = fresh.get_parameters()["optimizer"]["state"]
+        assert moments and all(torch.equal(v["exp_avg"], trained.get_parameters()["optimizer"]
+                                           ["state"][k]["exp_avg"]) for k, v in moments.items())
+    partial = {k: v for k, v in trained.get_parameters().items() if k != "z_star.optimizer"}
+    with pytest.raises(OPPOError, match=r"missing \['z_star.optimizer'\]"):
+        OPPO(env, config=TINY).set_parameters(partial)
+    OPPO(env, config=TINY).set_parameters(partial, exact_match=False)
+    with pytest.raises(OPPOError, match="do not fit this model") as info:
+        OPPO(env, config=TINY.replace(embed_dim=8)).set_parameters(trained.get_parameters())
+    assert "\n" not in str(info.value)
 
 
 def test_total_timesteps_is_taken_as_sb3_spells_it(model, dataset, prefs):
