@@ -805,6 +805,10 @@ def inspect_model(
     for key, value in model.config.to_dict().items():
         table.add_row(key, str(value))
     console.print(table)
+    obs_dim = model.observation_space.shape[0]
+    seen = f"{model.env_observation_space}, read flattened to {obs_dim} numbers" \
+        if model.env_observation_space is not None else f"{obs_dim} numbers"
+    console.print(f"observations: {seen}; actions: {model.action_space.shape[0]} numbers")
     spec = dataset or model.dataset_id
     if spec is None:
         return
