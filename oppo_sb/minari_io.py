@@ -173,7 +173,7 @@ def read_minari(dataset: Any) -> TrajectoryDataset:
     The dataset keeps the Minari observation space (Dict observations stay a Dict space)
     and holds the observations flattened."""
     obs_space, act_space = dataset.observation_space, dataset.action_space
-    if not isinstance(act_space, gym.spaces.Box) or len(act_space.shape) != 1:
+    if not is_flat(act_space):
         raise OPPOError(f"OPPO needs continuous actions (a 1-D Box), the dataset has "
                         f"{act_space}; discrete or structured actions are not supported")
     flat_box(obs_space)  # a space OPPO cannot flatten is refused before any reading

@@ -221,8 +221,7 @@ class RewardModel:
         refs: dict[str, Any] = {} if scores is None else {
             "ref_min_score": scores[0], "ref_max_score": scores[1]}
         return write_minari(
-            output_id, [e.observations if isinstance(e.observations, dict | tuple)
-                        else np.asarray(e.observations) for e in episodes],
+            output_id, [e.observations for e in episodes],
             [np.asarray(e.actions) for e in episodes], rewards, env=minari_env_spec(source),
             spaces=(space, source.action_space),
             terminations=[np.asarray(e.terminations) for e in episodes],
