@@ -779,6 +779,10 @@ def datasets_import_robomimic(
 
 
 # --------------------------------------------------------------------------------- inspect
+def _numbers(n: int) -> str:
+    return f"{n} number" + ("" if n == 1 else "s")
+
+
 @app.command("inspect")
 @friendly
 def inspect_model(
@@ -806,9 +810,9 @@ def inspect_model(
         table.add_row(key, str(value))
     console.print(table)
     obs_dim = model.observation_space.shape[0]
-    seen = f"{model.env_observation_space}, read flattened to {obs_dim} numbers" \
-        if model.env_observation_space is not None else f"{obs_dim} numbers"
-    console.print(f"observations: {seen}; actions: {model.action_space.shape[0]} numbers")
+    seen = f"{model.env_observation_space}, read flattened to {_numbers(obs_dim)}" \
+        if model.env_observation_space is not None else _numbers(obs_dim)
+    console.print(f"observations: {seen}; actions: {_numbers(model.action_space.shape[0])}")
     spec = dataset or model.dataset_id
     if spec is None:
         return

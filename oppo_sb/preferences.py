@@ -314,11 +314,11 @@ def _read_csv(data: bytes) -> dict[str, np.ndarray]:
     if missing:
         raise OPPOError(f"pairs.csv lacks column(s) {', '.join(missing)}")
     columns: dict[str, list[Any]] = {h: [] for h in header}
-    for row_number, row in enumerate(reader):
+    for row in reader:
         if not row:
             continue
         if len(row) != len(header):
-            raise OPPOError(f"pairs.csv row {row_number} has {len(row)} fields, the header "
+            raise OPPOError(f"pairs.csv line {reader.line_num} has {len(row)} fields, the header "
                             f"has {len(header)}")
         for name, value in zip(header, row, strict=True):
             try:
@@ -333,7 +333,7 @@ def _read_csv(data: bytes) -> dict[str, np.ndarray]:
                     columns[name].append(value)
             except ValueError:
                 kind = "an integer" if name in INT_COLUMNS else "a number"
-                raise OPPOError(f"pairs.csv row {row_number}: {name}={value!r} is not "
+                raise OPPOError(f"pairs.csv line {reader.line_num}: {name}={value!r} is not "
                                 f"{kind}") from None
     return {k: np.asarray(v, dtype=np.int64 if k in INT_COLUMNS else None)
             for k, v in columns.items()}

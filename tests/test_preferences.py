@@ -110,12 +110,18 @@ def test_empty_set_is_rejected(prefs, dataset):
         prefs.subset(np.zeros(len(prefs), bool)).validate(dataset)
 
 
-def test_malformed_csv_names_the_row(prefs, tmp_path):
+def test_malformed_csv_names_the_line(prefs, tmp_path):
     prefs.save(tmp_path / "p")
     lines = (tmp_path / "p" / "pairs.csv").read_text().splitlines()
     lines[3] = lines[3].replace(lines[3].split(",")[0], "abc", 1)
+    lines.insert(1, "")  # a blank line is skipped, and still counted as the editor counts it
     (tmp_path / "p" / "pairs.csv").write_text("\n".join(lines))
-    with pytest.raises(OPPOError, match="row 2: episode_id_i='abc' is not an integer"):
+    with pytest.raises(OPPOError, match="line 5: episode_id_i='abc' is not an integer"):
+        PreferenceSet.load(tmp_path / "p")
+    lines[4] += ",extra"
+    (tmp_path / "p" / "pairs.csv").write_text("\n".join(lines))
+    width = len(lines[0].split(","))
+    with pytest.raises(OPPOError, match=f"line 5 has {width + 1} fields, the header has {width}"):
         PreferenceSet.load(tmp_path / "p")
 
 
