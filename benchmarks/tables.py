@@ -365,6 +365,40 @@ def verdict(high: Sequence[dict[str, Any]], low: Sequence[dict[str, Any]]) -> st
     return "not settled (seed spreads overlap)"
 
 
+def alpha_of(row: dict[str, Any]) -> float | None:
+    """The triplet weight of an OPPO row whose config differs from its dataset's YAML in
+    alpha alone (None for any other variant)."""
+    values = variant_values(config_part(row["variant"]))
+    if _other_horizon(row) or set(values) - {"alpha"}:
+        return None
+    return float(values.get("alpha", dataset_config(row["dataset"]).get("alpha", 0.1)))
+
+
+def alpha_rows(oppo: list[dict[str, Any]], dataset: str) -> list[list[str]]:
+    """The summary's row on the default alpha: at the longest budget where two or more
+    alphas were run, the one with the highest mean, settled where its spread lies wholly
+    above every other alpha's."""
+    by_budget: dict[tuple[int, str], dict[float, list[dict[str, Any]]]] = defaultdict(
+        lambda: defaultdict(list))
+    for r in oppo:
+        if (alpha := alpha_of(r)) is not None and r.get("normalized") is not None:
+            by_budget[(r["steps"], r["preset"])][alpha].append(r)
+    compared = [b for b, runs in by_budget.items() if len(runs) > 1]
+    if not compared:
+        return []
+    steps, preset = max(compared)
+    runs = by_budget[(steps, preset)]
+    lead = max(runs, key=lambda a: np.mean([r["normalized"] for r in runs[a]]))
+    verdicts = {verdict(runs[lead], runs[a]) for a in runs if a != lead}
+    text = f"{lead:g} leads" if verdicts == {"holds"} else \
+        f"not settled ({lead:g} leads; " + (
+            "under 2 seeds)" if "not settled (under 2 seeds)" in verdicts
+            else "seed spreads overlap)")
+    return [["alpha (the triplet weight): the best of " + ", ".join(f"{a:g}" for a in sorted(runs)),
+             dataset, f"{steps}, {preset}", text,
+             "; ".join(f"{a:g}: {cell(runs[a])}" for a in sorted(runs))]]
+
+
 def summary_section(rows: list[dict[str, Any]]) -> list[str]:
     """Each paper claim, dataset by dataset, at the longest budget where both of its sides
     were measured (default config; default labels but in the label claim) and, where that
@@ -394,6 +428,9 @@ def summary_section(rows: list[dict[str, Any]]) -> list[str]:
         if len(counts) > 1:
             add(f"Table 6: {counts[-1]} labels > {counts[0]}", d,
                 {"method": "oppo", "labels": counts[-1]}, {"method": "oppo", "labels": counts[0]})
+    for d in datasets:
+        body.extend(alpha_rows([r for r in rows if r["dataset"] == d and r["method"] == "oppo"
+                                and r["labels"] == DEFAULT_LABELS], d))
     out = ["## Summary: the paper's claims", "",
            "Each claim at the longest budget (gradient steps, preset) where both of its sides "
            "were measured and, where that budget has one seed, also at the longest budget with "

@@ -597,6 +597,29 @@ def test_the_summary_compares_the_most_labels_with_the_fewest(tmp_path):
         "60.5 +- 0.5 (n=2) against 30.5 +- 0.5 (n=2) |" in summary
 
 
+def test_the_summary_names_the_best_alpha_and_whether_it_is_settled(tmp_path):
+    # hopper-medium's YAML says alpha 0.5: the default runs are that alpha
+    rows = [_row("oppo", s, v) for s, v in enumerate((60.0, 62.0, 61.0))]
+    rows += [_row("oppo", s, v, variant="alpha=0.05") for s, v in enumerate((40.0, 44.0, 42.0))]
+    rows += [_row("oppo", s, v, variant="alpha=0.1") for s, v in enumerate((50.0, 58.0))]
+    rows += [_row("oppo", 0, 99.0, variant="alpha=0.1,z_dim=8")]  # not alpha alone
+    out = tmp_path / "RESULTS.md"
+    tables.write_tables(rows, out)
+    summary = out.read_text().split("## Summary")[1].split("## Budget")[0]
+    assert "| alpha (the triplet weight): the best of 0.05, 0.1, 0.5 | hopper-medium | " \
+        "1000, cpu | 0.5 leads | 0.05: 42.0 +- 1.6; 0.1: 54.0 +- 4.0 (n=2); 0.5: 61.0 +- 0.8 |" \
+        in summary
+    rows[-2]["normalized"] = 80.0  # 0.1 now leads, its spread overlapping 0.5's
+    tables.write_tables(rows, out)
+    summary = out.read_text().split("## Summary")[1].split("## Budget")[0]
+    assert "| 1000, cpu | not settled (0.1 leads; seed spreads overlap) |" in summary
+    tables.write_tables(rows[:3] + rows[6:7], out)  # one seed of 0.1
+    summary = out.read_text().split("## Summary")[1].split("## Budget")[0]
+    assert "not settled (0.1 leads; under 2 seeds)" not in summary  # 50.0 < 61.0
+    assert "not settled (0.5 leads; under 2 seeds) | 0.1: 50.0 (n=1); 0.5: 61.0 +- 0.8 |" \
+        in summary
+
+
 def test_a_variant_restating_the_dataset_config_counts_as_the_default(tmp_path):
     assert tables.canonical_variant("hopper-medium", "alpha=0.5") == ""  # its YAML says 0.5
     assert tables.canonical_variant("hopper-medium", "alpha=0.5,z_dim=8") == "z_dim=8"
