@@ -416,20 +416,33 @@ def context_returns(model: Any, env_id: str, contexts: dict[str, Any],
                     episodes: int = EVAL_EPISODES, seed: int = EVAL_SEED) -> dict[str, Any]:
     """Each named context's returns: the policy deployed with it for ``episodes`` episodes
     from env seed ``seed`` (one env per episode)."""
-    from oppo_sb.envs.evaluation import evaluate_returns
+    return {name: returns for name, (returns, _) in
+            context_episodes(model, env_id, contexts, episodes, seed).items()}
 
-    returns = {}
+
+def context_episodes(model: Any, env_id: str, contexts: dict[str, Any],
+                     episodes: int = EVAL_EPISODES, seed: int = EVAL_SEED
+                     ) -> dict[str, tuple[Any, Any]]:
+    """Each named context's (returns, successes) as :func:`context_returns` runs them
+    (successes None where the env reports none)."""
+    from oppo_sb.envs.evaluation import evaluate_episodes
+
+    outcomes = {}
     for name, z in contexts.items():
         with model.using_context(z):
-            returns[name] = evaluate_returns(model, env_id, episodes, seed, n_envs=episodes)
-    return returns
+            outcomes[name] = evaluate_episodes(model, env_id, episodes, seed, n_envs=episodes)
+    return outcomes
 
 
 def context_rows(spec: RunSpec, model: Any, data: Any, wall: float,
                  contexts: dict[str, Any]) -> list[dict[str, Any]]:
-    """The final policy evaluated under each named context (``<method>@<name>`` rows)."""
-    return [_score_row(spec, f"{spec.method}@{name}", returns.tolist(), wall, data.ref_scores)
-            for name, returns in context_returns(model, data.env_spec.id, contexts).items()]
+    """The final policy evaluated under each named context (``<method>@<name>`` rows, with
+    the success rate where the env reports one)."""
+    return [_score_row(spec, f"{spec.method}@{name}", returns.tolist(), wall, data.ref_scores,
+                       **({} if successes is None else
+                          {"success_rate": float(successes.mean())}))
+            for name, (returns, successes)
+            in context_episodes(model, data.env_spec.id, contexts).items()]
 
 
 def deployment_rows(spec: RunSpec, model: Any, data: Any, wall: float

@@ -310,9 +310,46 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str,
     return out
 
 
+MANIPULATION_CONTEXTS = ("", "@z_high", "@z_low", "@z_high_traj", "@z_low_traj",
+                         "@z*-rescaled", "@z-nearest")
+
+
+def context_table(runs: Sequence[dict[str, Any]], contexts: Sequence[dict[str, Any]]
+                  ) -> tuple[list[str], list[list[str]]]:
+    """Header and body of the manipulation section's context table: per dataset, method,
+    budget, labels and variant, the return (and success) under each context and the action
+    errors of table (f), averaged over seeds."""
+    keys = sorted({(r["dataset"], r["method"], r["steps"], r["labels"], r["variant"])
+                   for r in runs})
+
+    def outcome(group: list[dict[str, Any]]) -> str:
+        if not group:
+            return "-"
+        rates = [r["success_rate"] for r in group if r.get("success_rate") is not None]
+        text = f"{np.mean([r['score'] for r in group]):.1f}"
+        return text + (f" ({100 * np.mean(rates):.0f}%)" if rates else "")
+
+    body = []
+    for d, m, steps, n, v in keys:
+        where = {"dataset": d, "steps": steps, "labels": n, "variant": v}
+        group = select(runs, method=m, **where)
+        use = [r["context_use"] for r in group if "context_use" in r]
+        errors = " / ".join(f"{np.mean([u[f] for u in use]):.3f}"
+                            for f in ("own", "shuffled", "deployed")) if use else "-"
+        body.append([d, NAMES[m], str(steps), str(n), v or "-", str(len(group)),
+                     *(outcome(group if not c else select(contexts, method=m + c, **where))
+                       for c in MANIPULATION_CONTEXTS), errors])
+    return (["dataset", "method", "steps", "labels", "variant", "seeds", "z*",
+             "z_high (segment)", "z_low (segment)", "z_high (trajectory)",
+             "z_low (trajectory)", "z* rescaled", "nearest embedding",
+             "action error own / shuffled / z*"], body)
+
+
 def manipulation_section(rows: list[dict[str, Any]],
-                         ordered: Sequence[dict[str, Any]] = ()) -> list[str]:
-    """Success rates on the robosuite tasks (no D4RL-style normalisation exists there) and,
+                         ordered: Sequence[dict[str, Any]] = (),
+                         contexts: Sequence[dict[str, Any]] = ()) -> list[str]:
+    """Success rates on the robosuite tasks (no D4RL-style normalisation exists there), the
+    OPPO runs under other contexts (``contexts``: their ``<method>@<context>`` rows) and,
     from ``ordered`` (their ``prefs`` rows), how well the learned preferences order pairs."""
     out = ["## Manipulation: success rate of the final policy (OPPO under z*)", ""]
 
@@ -333,6 +370,15 @@ def manipulation_section(rows: list[dict[str, Any]],
     out.extend(markdown(["dataset", "method", "steps", "preset", "labels", "success", "seeds",
                          "episodes", "return"], body))
     out.extend(["", "Produced by:", "", *commands(rows), ""])
+    runs = [r for r in rows if r["method"] in ("oppo", "oppo-a")]
+    if runs:
+        out.extend(["### The OPPO policies under other contexts, and whether they read z", "",
+                    "Mean return (success rate where the env reported one) of each final "
+                    "policy under z* (the episodes of the table above), the best and worst "
+                    "segment's and trajectory's embeddings (table b), z* rescaled and the "
+                    "nearest embedding (table g; 10 episodes each), then table (f)'s action "
+                    "errors.",
+                    "", *markdown(*context_table(runs, contexts)), ""])
     if ordered:
         out.extend([f"### {ORDERING_TITLE}", "", ordering_note(ordered), "",
                     *markdown(*ordering_table(ordered)), "",
@@ -477,6 +523,7 @@ def write_tables(rows: list[dict[str, Any]], path: Path,
     manipulation = [r for r in rows if "success_rate" in r and "@" not in r["method"]]
     robot_data = {r["dataset"] for r in manipulation}
     robot_prefs = [r for r in rows if r["dataset"] in robot_data and r["method"] == "prefs"]
+    robot_contexts = [r for r in rows if r["dataset"] in robot_data and "@" in r["method"]]
     rows = [r for r in rows if r["dataset"] not in robot_data]
     for r in rows:
         groups[(r["steps"], r["preset"])].append(r)
@@ -495,7 +542,7 @@ def write_tables(rows: list[dict[str, Any]], path: Path,
     for (steps, preset), group in sorted(groups.items()):
         lines.extend(budget_section(group, steps, preset, source))
     if manipulation:
-        lines.extend(manipulation_section(manipulation, robot_prefs))
+        lines.extend(manipulation_section(manipulation, robot_prefs, robot_contexts))
     if notes.exists():
         lines.extend(["## Reading these numbers", "", notes.read_text().strip(), ""])
     from oppo_sb.save_util import atomic_bytes

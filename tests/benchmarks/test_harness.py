@@ -378,6 +378,39 @@ def test_manipulation_rows_get_a_success_table(tmp_path):
     assert "| oppo-sb/lift/mixed-v0 | BC | 1000 | cpu | 1000 | 30% | 1 | 50 | 9.0 |" in section
     assert section.index("| OPPO |") < section.index("| BC |")
     assert "lift" not in text.split("## Manipulation")[0]  # kept out of the D4RL tables
+    # the OPPO runs under other contexts: z* from the rows above, the others as measured
+    assert "| oppo-sb/lift/mixed-v0 | OPPO | 1000 | 1000 | - | 2 | 20.0 (60%) | - | 3.0 | " \
+        "- | - | - | - | - |" in section
+
+
+def test_manipulation_contexts_report_success_and_context_use(tmp_path):
+    use = {"own": 0.1, "shuffled": 0.3, "deployed": 0.25, "action_variance": 0.4}
+    lift = "oppo-sb/lift/mixed-v0"
+    rows = [{**_row("oppo", 0, None, dataset=lift), "success_rate": 0.04, "score": 110.2,
+             "returns": [110.2] * 50, "context_use": use},
+            {**_row("oppo@z_high", 0, None, dataset=lift), "score": 40.0, "success_rate": 0.3},
+            {**_row("oppo@z-nearest", 0, None, dataset=lift), "score": 16.4}]
+    out = tmp_path / "RESULTS.md"
+    tables.write_tables(rows, out)
+    assert "| 1 | 110.2 (4%) | 40.0 (30%) | - | - | - | - | 16.4 | 0.100 / 0.300 / 0.250 |" \
+        in out.read_text().split("## Manipulation")[1]
+
+
+def test_context_rows_carry_the_success_rate_of_envs_that_report_one(monkeypatch):
+    import numpy as np
+
+    outcomes = {"z_high": (np.array([5.0, 7.0]), np.array([True, False])),
+                "z_low": (np.array([1.0, 1.0]), None)}
+    monkeypatch.setattr(harness, "context_episodes", lambda *a, **k: outcomes)
+
+    class Data:
+        ref_scores = (0.0, 10.0)
+        env_spec = type("Spec", (), {"id": "some-env"})
+
+    spec = harness.RunSpec(method="oppo", dataset="hopper-medium", seed=0, steps=10, labels=1000)
+    high, low = harness.context_rows(spec, None, Data(), 1.0, {"z_high": 0, "z_low": 0})
+    assert (high["method"], high["score"], high["success_rate"]) == ("oppo@z_high", 6.0, 0.5)
+    assert low["normalized"] == 10.0 and "success_rate" not in low
 
 
 def test_context_use_gets_a_table(tmp_path):
