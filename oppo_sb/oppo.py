@@ -762,8 +762,8 @@ class OPPO:
         if print_system_info:
             _print_system_info(path, resolve_device(device))
         values, weights, optimizer, source = read_declared(path, FILE_FIELDS)
-        if custom_objects:
-            values.update({k: v for k, v in custom_objects.items() if k in values})
+        replaced = sorted(k for k in custom_objects or {} if k in values)
+        values.update({k: custom_objects[k] for k in replaced} if custom_objects else {})
         structured = values["env_observation_space"]
         if structured is not None and (is_flat(structured) or flat_box(structured).shape
                                        != values["observation_space"].shape):
@@ -781,8 +781,14 @@ class OPPO:
                 raise ValueError("torch_rng is not a torch generator state")
             model._torch_rng = torch_rng
         except (KeyError, RuntimeError, ValueError, TypeError) as exc:
+            cause = f"{type(exc).__name__}: {str(exc).splitlines()[0][:120]}"
+            if replaced:
+                raise OPPOError(f"{source}: its weights do not fit the model that "
+                                f"custom_objects ({', '.join(replaced)}) describes ({cause}); "
+                                "change hyperparameters with OPPO.load(path, field=value) "
+                                "instead") from None
             raise OPPOError(f"{source} does not match this oppo-sb's model layout "
-                            f"({type(exc).__name__}: {str(exc).splitlines()[0][:120]})") from None
+                            f"({cause})") from None
         if env is not None:
             model.set_env(env)
         return model

@@ -130,8 +130,12 @@ def test_load_takes_sb3s_keywords(trained, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "== CURRENT SYSTEM INFO ==" in out and "== SAVED MODEL SYSTEM INFO ==" in out
     assert out.count("- PyTorch: ") == 2
-    with pytest.raises(OPPOError, match="model layout"):
+    with pytest.raises(OPPOError, match=r"custom_objects \(observation_space\) describes"):
         OPPO.load(path, custom_objects={"observation_space": gym.spaces.Box(-1, 1, (3,))})
+    with pytest.raises(OPPOError, match=r"custom_objects \(config\).*OPPO.load\(path, "
+                       r"field=value\)"):
+        OPPO.load(path, custom_objects={"config": {"dropout": 0.0}})  # the rest: defaults
+    assert OPPO.load(path, dropout=0.0).config.dropout == 0.0
 
 
 def test_get_and_set_parameters_move_a_trained_model_into_another(trained, env, tmp_path):
