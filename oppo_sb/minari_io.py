@@ -140,12 +140,30 @@ def load_minari(spec: str) -> Any:
     try:
         return minari.load_dataset(dataset_id, download=True)
     except Exception as exc:  # network down, unknown remote id, server error
-        reason = ("Minari's remote support is not installed" if isinstance(exc, ImportError)
-                  else "no such remote dataset, or no network")
+        reason = _download_failure(exc)
         raise OPPOError(
             f"dataset {dataset_id!r} is not in the local Minari store ({root}) and could not "
             f"be downloaded ({reason}); build it locally with 'oppo-sb datasets build', "
             "check the id with 'oppo-sb datasets list', or set MINARI_DATASETS_PATH") from None
+
+
+def _download_failure(exc: BaseException) -> str:
+    """Why Minari's download failed, from the exception and its causes: its remote client
+    missing, the remote out of reach (socket and HTTP clients' connection errors are
+    ``OSError`` or named ``Connect...`` / ``...Timeout``), or the id not on the remote."""
+    chain: list[BaseException] = []
+    cause: BaseException | None = exc
+    while cause is not None and cause not in chain:
+        chain.append(cause)
+        cause = cause.__cause__ or cause.__context__
+    if any(isinstance(c, ImportError) for c in chain):
+        return ("Minari's remote support is not installed: pip install 'minari[hf]'")
+    names = [type(c).__name__ for c in chain]
+    if any(isinstance(c, OSError) for c in chain) or any(
+            "Connect" in n or "Timeout" in n for n in names):
+        remote = os.environ.get("MINARI_REMOTE", "Minari's remote (the Hugging Face Hub)")
+        return f"no network: {remote} cannot be reached"
+    return "no such remote dataset"
 
 
 def as_trajectory_dataset(dataset: Any) -> TrajectoryDataset:

@@ -80,5 +80,30 @@ def test_missing_dataset_offline_names_the_local_build(minari_store, monkeypatch
         raise ConnectionError("no network")
 
     monkeypatch.setattr(minari, "load_dataset", no_network)
-    with pytest.raises(OPPOError, match="oppo-sb datasets build"):
+    with pytest.raises(OPPOError, match=r"no network: .*oppo-sb datasets build"):
         load_minari("minari:hopper-medium")
+
+
+class ConnectError(Exception):
+    """Named as httpx names its connection failure (not an OSError)."""
+
+
+@pytest.mark.parametrize("failure, reason", [
+    (ConnectError("[Errno -2] Name or service not known"), "no network: "),
+    (TimeoutError("timed out"), "no network: "),
+    (ValueError("Couldn't find the dataset mujoco/hopper/nothing-v0"), "no such remote dataset"),
+    (ImportError("No module named 'huggingface_hub'"),
+     r"Minari's remote support is not installed: pip install 'minari\[hf\]'"),
+])
+def test_a_failed_download_says_why(minari_store, monkeypatch, failure, reason):
+    import minari
+
+    def download(*args, **kwargs):
+        try:
+            raise failure
+        except Exception as exc:  # as Minari wraps its client's errors
+            raise RuntimeError("download failed") from exc
+
+    monkeypatch.setattr(minari, "load_dataset", download)
+    with pytest.raises(OPPOError, match=f"could not be downloaded \\({reason}"):
+        load_minari("minari:mujoco/hopper/nothing-v0")
