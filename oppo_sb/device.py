@@ -99,7 +99,7 @@ def resolve_precision(name: str, device: torch.device) -> str:
 BF16_ACTING_MIN_WORK = 4e6
 """Below this batch x tokens x width^2, ``precision="auto"`` acts in fp32 on a CPU even where it
 trains in bf16: there bf16's casts cost more than its faster products save. Measured on an
-AVX512-BF16 CPU (2-core AMD EPYC, Zen 5, 2 threads, README "Speed and memory"): at width 128
+AVX512-BF16 CPU (2-core AMD EPYC, Zen 5, 2 threads, ``benchmarks/SPEED.md``): at width 128
 and 59 tokens fp32 acted in 0.65 against 0.85 ms at batch 1 and level at batch 4, bf16 ahead
 from batch 6; at width 64 level at batch 16, bf16 ahead at 64."""
 

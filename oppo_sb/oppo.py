@@ -157,8 +157,8 @@ class OPPO:
         C++ compiler). Acting only: each new batch size, and a history with or without
         padding, compiles once (22 to 29 s measured on a 2-core CPU); on that CPU it then
         acts level with eager (0.98x to 1.05x), so it is kept for GPUs (not measured there
-        yet); training stays eager, which measured faster than compiled (README, "Speed and
-        memory")
+        yet); training stays eager, which measured faster than compiled
+        (``benchmarks/SPEED.md``)
     :param verbose: 1 prints SB3 log tables to stdout
     :param tensorboard_log: folder for tensorboard logs, or None
     """
