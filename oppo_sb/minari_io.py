@@ -3,10 +3,12 @@ scores, writing and new-id checks. Nothing else in oppo-sb calls Minari."""
 
 from __future__ import annotations
 
+import logging
 import os
 import re
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from typing import Any
 
@@ -138,13 +140,29 @@ def load_minari(spec: str) -> Any:
                             f"({type(exc).__name__}); its files are damaged: delete that folder "
                             "and rebuild or re-download it") from None
     try:
-        return minari.load_dataset(dataset_id, download=True)
+        with _quiet_remote_client():
+            return minari.load_dataset(dataset_id, download=True)
     except Exception as exc:  # network down, unknown remote id, server error
         reason = _download_failure(exc)
         raise OPPOError(
             f"dataset {dataset_id!r} is not in the local Minari store ({root}) and could not "
             f"be downloaded ({reason}); build it locally with 'oppo-sb datasets build', "
             "check the id with 'oppo-sb datasets list', or set MINARI_DATASETS_PATH") from None
+
+
+@contextmanager
+def _quiet_remote_client() -> Iterator[None]:
+    """Keep the Hugging Face client's per-retry warnings off the terminal while Minari
+    downloads: a failed download is reported once, in the error that follows."""
+    with suppress(ImportError):  # imported first: importing it sets its logger's level
+        import huggingface_hub.utils.logging  # noqa: F401
+    client = logging.getLogger("huggingface_hub")
+    level = client.level
+    client.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        client.setLevel(level)
 
 
 def _download_failure(exc: BaseException) -> str:
@@ -159,6 +177,8 @@ def _download_failure(exc: BaseException) -> str:
     if any(isinstance(c, ImportError) for c in chain):
         return ("Minari's remote support is not installed: pip install 'minari[hf]'")
     names = [type(c).__name__ for c in chain]
+    if "OfflineModeIsEnabled" in names:
+        return "downloads are switched off: HF_HUB_OFFLINE is set"
     if any(isinstance(c, OSError) for c in chain) or any(
             "Connect" in n or "Timeout" in n for n in names):
         remote = os.environ.get("MINARI_REMOTE", "Minari's remote (the Hugging Face Hub)")

@@ -2,8 +2,14 @@
 
 from __future__ import annotations
 
+import os
+
 import gymnasium as gym
 import pytest
+
+# No test downloads: an id missing from the local store fails at once instead of after the
+# Hugging Face client's retries (tests/test_data.py checks the messages of real failures).
+os.environ["HF_HUB_OFFLINE"] = "1"
 
 import oppo_sb.envs  # noqa: F401  (registers oppo_sb/PointGoal-v0)
 from oppo_sb import OPPO, OPPOConfig, PreferenceSet, TrajectoryDataset, scripted_preferences

@@ -91,14 +91,22 @@ class ConnectError(Exception):
 @pytest.mark.parametrize("failure, reason", [
     (ConnectError("[Errno -2] Name or service not known"), "no network: "),
     (TimeoutError("timed out"), "no network: "),
+    (type("OfflineModeIsEnabled", (ConnectionError,), {})("offline"),
+     "downloads are switched off: HF_HUB_OFFLINE is set"),
     (ValueError("Couldn't find the dataset mujoco/hopper/nothing-v0"), "no such remote dataset"),
     (ImportError("No module named 'huggingface_hub'"),
      r"Minari's remote support is not installed: pip install 'minari\[hf\]'"),
 ])
-def test_a_failed_download_says_why(minari_store, monkeypatch, failure, reason):
+def test_a_failed_download_says_why(minari_store, monkeypatch, caplog, failure, reason):
+    import logging
+
     import minari
 
+    client = logging.getLogger("huggingface_hub")
+    level = client.level
+
     def download(*args, **kwargs):
+        logging.getLogger("huggingface_hub.utils._http").warning("Retrying in 1s [Retry 1/5].")
         try:
             raise failure
         except Exception as exc:  # as Minari wraps its client's errors
@@ -107,3 +115,5 @@ def test_a_failed_download_says_why(minari_store, monkeypatch, failure, reason):
     monkeypatch.setattr(minari, "load_dataset", download)
     with pytest.raises(OPPOError, match=f"could not be downloaded \\({reason}"):
         load_minari("minari:mujoco/hopper/nothing-v0")
+    assert "Retrying" not in caplog.text  # the client's retries stay off the terminal
+    assert client.level == level
