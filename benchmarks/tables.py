@@ -436,10 +436,13 @@ def alpha_rows(oppo: list[dict[str, Any]], dataset: str) -> list[list[str]]:
     runs = by_budget[(steps, preset)]
     lead = max(runs, key=lambda a: np.mean([r["normalized"] for r in runs[a]]))
     verdicts = {verdict(runs[lead], runs[a]) for a in runs if a != lead}
-    text = f"{lead:g} leads" if verdicts == {"holds"} else \
-        f"not settled ({lead:g} leads; " + (
-            "under 2 seeds)" if "not settled (under 2 seeds)" in verdicts
-            else "seed spreads overlap)")
+    # the leader has the highest mean, so against each other alpha it holds or is not settled
+    if verdicts == {"holds"}:
+        text = f"{lead:g} leads"
+    else:
+        why = "under 2 seeds" if "not settled (under 2 seeds)" in verdicts \
+            else "seed spreads overlap"
+        text = f"not settled ({lead:g} leads; {why})"
     return [["alpha (the triplet weight): the best of " + ", ".join(f"{a:g}" for a in sorted(runs)),
              dataset, f"{steps}, {preset}", text,
              "; ".join(f"{a:g}: {cell(runs[a])}" for a in sorted(runs))]]

@@ -175,7 +175,7 @@ def _download_failure(exc: BaseException) -> str:
         chain.append(cause)
         cause = cause.__cause__ or cause.__context__
     if any(isinstance(c, ImportError) for c in chain):
-        return ("Minari's remote support is not installed: pip install 'minari[hf]'")
+        return "Minari's remote support is not installed: pip install 'minari[hf]'"
     names = [type(c).__name__ for c in chain]
     if "OfflineModeIsEnabled" in names:
         return "downloads are switched off: HF_HUB_OFFLINE is set"

@@ -762,8 +762,9 @@ class OPPO:
         if print_system_info:
             _print_system_info(path, resolve_device(device))
         values, weights, optimizer, source = read_declared(path, FILE_FIELDS)
-        replaced = sorted(k for k in custom_objects or {} if k in values)
-        values.update({k: custom_objects[k] for k in replaced} if custom_objects else {})
+        custom = custom_objects or {}
+        replaced = sorted(k for k in custom if k in values)
+        values.update({k: custom[k] for k in replaced})
         structured = values["env_observation_space"]
         if structured is not None and (is_flat(structured) or flat_box(structured).shape
                                        != values["observation_space"].shape):
