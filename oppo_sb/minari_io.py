@@ -6,11 +6,13 @@ from __future__ import annotations
 import logging
 import os
 import re
+import socket
 import warnings
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from typing import Any
+from urllib.parse import urlsplit
 
 import gymnasium as gym
 import numpy as np
@@ -140,14 +142,45 @@ def load_minari(spec: str) -> Any:
                             f"({type(exc).__name__}); its files are damaged: delete that folder "
                             "and rebuild or re-download it") from None
     try:
-        with _quiet_remote_client():
-            return minari.load_dataset(dataset_id, download=True)
+        reason = _unreachable_remote()
+        if reason is None:
+            with _quiet_remote_client():
+                return minari.load_dataset(dataset_id, download=True)
     except Exception as exc:  # network down, unknown remote id, server error
         reason = _download_failure(exc)
-        raise OPPOError(
-            f"dataset {dataset_id!r} is not in the local Minari store ({root}) and could not "
-            f"be downloaded ({reason}); build it locally with 'oppo-sb datasets build', "
-            "check the id with 'oppo-sb datasets list', or set MINARI_DATASETS_PATH") from None
+    raise OPPOError(
+        f"dataset {dataset_id!r} is not in the local Minari store ({root}) and could not "
+        f"be downloaded ({reason}); build it locally with 'oppo-sb datasets build', "
+        "check the id with 'oppo-sb datasets list', or set MINARI_DATASETS_PATH")
+
+
+_REMOTE_HOSTS = {"hf": "HF_ENDPOINT", "gcp": "https://storage.googleapis.com"}
+
+
+def _unreachable_remote(timeout: float = 5.0) -> str | None:
+    """Why Minari's remote cannot be reached, found in at most ``timeout`` seconds, or None
+    when it may be: without it a machine with no network waits out the remote client's
+    retries (about 40 s) in silence. Only a direct connection is tried: behind a proxy, with
+    HF_HUB_OFFLINE set (the client then refuses at once) or for a remote of an unknown kind,
+    the client's own attempt decides."""
+    if any(os.environ.get(v) for v in ("HTTPS_PROXY", "https_proxy", "ALL_PROXY", "all_proxy")):
+        return None
+    if os.environ.get("HF_HUB_OFFLINE", "").upper() in ("1", "ON", "YES", "TRUE"):
+        return None
+    remote = os.environ.get("MINARI_REMOTE", "hf://farama-minari")
+    endpoint = _REMOTE_HOSTS.get(remote.partition("://")[0])
+    if endpoint == "HF_ENDPOINT":
+        endpoint = os.environ.get("HF_ENDPOINT", "https://huggingface.co")
+    if endpoint is None:
+        return None
+    url = urlsplit(endpoint)
+    if not url.hostname:
+        return None
+    try:
+        socket.create_connection((url.hostname, url.port or 443), timeout=timeout).close()
+    except OSError as exc:
+        return f"no network: {remote} cannot be reached, {url.hostname}: {exc.strerror or exc}"
+    return None
 
 
 @contextmanager

@@ -84,6 +84,43 @@ def test_missing_dataset_offline_names_the_local_build(minari_store, monkeypatch
         load_minari("minari:hopper-medium")
 
 
+def test_no_network_is_found_before_the_clients_retries(minari_store, monkeypatch):
+    import socket
+
+    import minari
+
+    tried = []
+
+    def unreachable(address, timeout):
+        tried.append((address, timeout))
+        raise socket.gaierror(-2, "Name or service not known")
+
+    def download(*args, **kwargs):
+        raise AssertionError("the remote client was called with no network")
+
+    monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
+    for proxy in ("HTTPS_PROXY", "https_proxy", "ALL_PROXY", "all_proxy", "MINARI_REMOTE",
+                  "HF_ENDPOINT"):
+        monkeypatch.delenv(proxy, raising=False)
+    monkeypatch.setattr(socket, "create_connection", unreachable)
+    monkeypatch.setattr(minari, "load_dataset", download)
+    with pytest.raises(OPPOError, match=r"no network: hf://farama-minari cannot be reached"
+                       r", huggingface.co: Name or service not known\); build it locally"):
+        load_minari("minari:mujoco/hopper/nothing-v0")
+    assert tried == [(("huggingface.co", 443), 5.0)]
+
+    monkeypatch.setenv("HF_ENDPOINT", "https://mirror.example:8443")
+    with pytest.raises(OPPOError, match=r", mirror.example: "):
+        load_minari("minari:mujoco/hopper/nothing-v0")
+    assert tried[-1][0] == ("mirror.example", 8443)
+
+    # Behind a proxy only the client can tell: no direct connection is tried.
+    monkeypatch.setenv("HTTPS_PROXY", "http://proxy.example:3128")
+    monkeypatch.setattr(minari, "load_dataset", lambda *a, **k: "downloaded")
+    assert load_minari("minari:mujoco/hopper/nothing-v0") == "downloaded"
+    assert len(tried) == 2
+
+
 class ConnectError(Exception):
     """Named as httpx names its connection failure (not an OSError)."""
 
