@@ -17,6 +17,7 @@ import time
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -49,7 +50,6 @@ from oppo_sb.save_util import (
     apply_fields,
     dump_fields,
     read_declared,
-    read_model,
     write_model,
 )
 from oppo_sb.spaces import flat_box, flatten, is_flat, layout
@@ -759,9 +759,9 @@ class OPPO:
         them); ``print_system_info`` prints the versions and hardware the file was saved with
         beside this machine's. ``force_reset`` changes nothing: ``learn`` never steps an env,
         so there is no episode to reset."""
-        if print_system_info:
-            _print_system_info(path, resolve_device(device))
-        values, weights, optimizer, source = read_declared(path, FILE_FIELDS)
+        show = partial(_print_system_info, device=resolve_device(device))
+        values, weights, optimizer, source = read_declared(
+            path, FILE_FIELDS, on_data=show if print_system_info else None)
         custom = custom_objects or {}
         replaced = sorted(k for k in custom if k in values)
         values.update({k: custom[k] for k in replaced})
@@ -861,8 +861,8 @@ class OPPO:
         self.policy.weights_changed()
 
 
-def _print_system_info(path: str | Path, device: torch.device) -> None:
-    saved = read_model(path)[0].get("system_info")
+def _print_system_info(data: dict[str, Any], device: torch.device) -> None:
+    saved = data.get("system_info")
     here = system_info(device)
     print("== CURRENT SYSTEM INFO ==")
     for key, value in here.items():

@@ -357,11 +357,15 @@ def read_fields(data: dict[str, Any], declared: tuple[Field, ...], source: Path 
 
 
 def read_declared(path: str | os.PathLike[str], declared: tuple[Field, ...],
-                  kind: str = "oppo") -> tuple[dict[str, Any], dict[str, torch.Tensor],
-                                               dict[str, torch.Tensor], Path]:
+                  kind: str = "oppo", on_data: Callable[[dict[str, Any]], None] | None = None
+                  ) -> tuple[dict[str, Any], dict[str, torch.Tensor],
+                             dict[str, torch.Tensor], Path]:
     """A model file read and checked against a class's declaration: (its fields' values,
-    finite weights, optimizer tensors, the file's path)."""
+    finite weights, optimizer tensors, the file's path). ``on_data`` sees the file's data
+    entry as read, before any field is checked."""
     data, weights, optimizer = read_model(path, kind)
+    if on_data is not None:
+        on_data(data)
     source = model_path(path)
     check_finite(weights, source)
     return read_fields(data, declared, source), weights, optimizer, source

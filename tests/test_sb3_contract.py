@@ -120,9 +120,14 @@ def test_continue_with_reset_num_timesteps_false(model, dataset, prefs):
     assert model.num_timesteps == 10
 
 
-def test_load_takes_sb3s_keywords(trained, tmp_path, capsys):
+def test_load_takes_sb3s_keywords(trained, tmp_path, capsys, monkeypatch):
+    import zipfile
+
     path = trained.save(tmp_path / "m.zip")
     wider = gym.spaces.Box(-5.0, 5.0, (2,), np.float32)
+    opened = []
+    real_zip = zipfile.ZipFile
+    monkeypatch.setattr(zipfile, "ZipFile", lambda *a, **k: opened.append(a) or real_zip(*a, **k))
     loaded = OPPO.load(path, custom_objects={"observation_space": wider, "lr_schedule": 0.0,
                                              "learning_rate": 0.0}, print_system_info=True,
                        force_reset=False)
@@ -130,6 +135,8 @@ def test_load_takes_sb3s_keywords(trained, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "== CURRENT SYSTEM INFO ==" in out and "== SAVED MODEL SYSTEM INFO ==" in out
     assert out.count("- PyTorch: ") == 2
+    assert len(opened) == 1  # the file is read once, system info included
+    monkeypatch.undo()
     with pytest.raises(OPPOError, match=r"custom_objects \(observation_space\) describes"):
         OPPO.load(path, custom_objects={"observation_space": gym.spaces.Box(-1, 1, (3,))})
     with pytest.raises(OPPOError, match=r"custom_objects \(config\).*OPPO.load\(path, "
