@@ -588,9 +588,10 @@ def import_labels(
     if is_imitation_file(source):
         prefs = from_imitation(data, source)
     else:
+        first, second, labels = read_label_file(source)  # a file it cannot read: say so first
         if length is None:
-            raise OPPOError("index-based labels need --length (the segment length)")
-        first, second, labels = read_label_file(source)
+            raise OPPOError(f"{source} holds index-based labels: give their segment length "
+                            "with --length (Preference Transformer's query_len, often 100)")
         prefs = from_global_indices(data, first, second, labels, length, origin=str(source))
     path = prefs.save(output)
     console.print(f"Wrote {len(prefs)} pairs from {source} to {path}.")

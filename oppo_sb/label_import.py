@@ -63,13 +63,20 @@ class _RestrictedUnpickler(pickle.Unpickler):
         return super().find_class(module, name)
 
 
-def safe_unpickle(data: bytes) -> Any:
+READABLE = ("a Preference Transformer label folder, a Uni-RLHF-style .pkl / .npz label file "
+            "or an imitation PreferenceDataset pickle")
+
+
+def safe_unpickle(data: bytes, source: str | Path = "the pickle") -> Any:
     try:
         return _RestrictedUnpickler(io.BytesIO(data)).load()
     except OPPOError:
         raise
     except Exception as exc:
-        raise OPPOError(f"cannot read the pickle ({type(exc).__name__}: {exc})") from None
+        detail = str(exc).splitlines()[0][:80] if str(exc) else ""
+        raise OPPOError(f"{source} is not a label file oppo-sb reads (unpickling failed: "
+                        f"{type(exc).__name__}{': ' + detail if detail else ''}); pass "
+                        f"{READABLE}") from None
 
 
 def _read_mapping(path: Path) -> dict[str, Any]:
@@ -79,7 +86,7 @@ def _read_mapping(path: Path) -> dict[str, Any]:
                 return {k: npz[k] for k in npz.files}
         except ValueError as exc:
             raise OPPOError(f"{path} needs pickle to load ({exc}); store plain arrays") from None
-    content = safe_unpickle(path.read_bytes())
+    content = safe_unpickle(path.read_bytes(), path)
     if not isinstance(content, dict):
         raise OPPOError(f"{path} holds a {type(content).__name__}, expected a mapping of arrays")
     return content
@@ -104,7 +111,7 @@ def read_label_file(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarra
         if not (first and second and labels.exists()):
             raise OPPOError(f"{source} is not a Preference Transformer label folder (needs "
                             "indices_num<N>, indices_2_num<N> and label_human)")
-        arrays = [np.asarray(safe_unpickle(p.read_bytes())).reshape(-1)
+        arrays = [np.asarray(safe_unpickle(p.read_bytes(), p)).reshape(-1)
                   for p in (first[0], second[0], labels)]
         return arrays[0], arrays[1], arrays[2]
     mapping = _read_mapping(source)
@@ -151,7 +158,7 @@ def is_imitation_file(path: str | Path) -> bool:
     if not source.is_file() or source.suffix == ".npz":
         return False
     try:
-        content = safe_unpickle(source.read_bytes())
+        content = safe_unpickle(source.read_bytes(), source)
     except OPPOError:
         return False
     return hasattr(content, "fragments1")
@@ -163,7 +170,7 @@ def from_imitation(dataset: TrajectoryDataset, path: str | Path) -> PreferenceSe
     source = Path(path)
     if not source.is_file():
         raise OPPOError(f"imitation preference file {source} does not exist")
-    content = safe_unpickle(source.read_bytes())
+    content = safe_unpickle(source.read_bytes(), source)
     if not all(hasattr(content, k) for k in ("fragments1", "fragments2", "preferences")):
         raise OPPOError(f"{source} is not an imitation PreferenceDataset")
     index: dict[bytes, list[int]] = {}

@@ -41,6 +41,7 @@ def world(tmp_path_factory):
         assert out.exit_code == 0, out.output
     np.savez(root / "labels.npz", indices_1=np.array([0, 5]), indices_2=np.array([10, 2]),
              human_label=np.array([1, 0]))
+    (root / "notes.pkl").write_bytes(b"labels are in the spreadsheet\n")
     yield root
     mp.undo()
 
@@ -73,6 +74,12 @@ LATE_FAILURES = {
                                  "{root}/prefs"], "no episode has 500 steps"),
     "import-labels out of range": (["import-labels", "{root}/labels.npz", "-d", DATASET, "--length",
                               "4000", "-o", "{root}/prefs"], "4000"),
+    "import-labels without --length": (["import-labels", "{root}/labels.npz", "-d", DATASET,
+                                        "-o", "{root}/prefs"],
+                                       "give their segment length with --length"),
+    "import-labels of a file it cannot read": (
+        ["import-labels", "{root}/notes.pkl", "-d", DATASET, "-o", "{root}/prefs"],
+        "notes.pkl is not a label file oppo-sb reads (unpickling failed"),
     "relabel, preferences of another dataset": (
         ["relabel", DATASET, "-p", "{root}/other.zip", "--steps", "2", "--save-model",
          "{root}/reward.zip", "--output-id", "oppo-sb/pointgoal/medium-x-v0"],
