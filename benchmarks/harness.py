@@ -701,6 +701,10 @@ def command_run(args: argparse.Namespace) -> None:
     for line in refused:
         print(line, flush=True)
     print(f"{len(specs)} runs to do", flush=True)
+    for spec in specs if len(specs) > 1 or args.dry_run else []:
+        print(f"  {spec_label(spec)}: {checkpoint_state(spec)}", flush=True)
+    if args.dry_run:
+        return
 
     def say(line: str) -> None:
         # One write per line, so the pool's threads never interleave inside a line.
@@ -755,6 +759,24 @@ def command_run(args: argparse.Namespace) -> None:
         say(f"{len(failed)} of {len(specs)} runs failed:")
         for line in failed:
             say(f"  {line}")
+
+
+def checkpoint_state(spec: RunSpec) -> str:
+    """Where a run would begin: afresh, or at its checkpoint (steps done, time spent)."""
+    if spec.method in ("oppo", "oppo-a"):
+        final = spec.final_model_file
+        meta = final.with_name(final.stem + ".progress.json")
+    else:  # d3rlpy_baselines.py's checkpoint: its .json beside the weights
+        meta = (RUNS / slug(spec.dataset) / f"{spec.method}-{spec.run_tag()}").with_suffix(
+            ".json")
+    try:
+        progress = json.loads(meta.read_text())
+        step, wall = int(progress["step"]), float(progress["wall_s"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return "starts afresh"
+    rate = f", {step / wall:.3g} steps/s" if wall > 0 else ""
+    return (f"resumes at step {step:,} of {spec.steps:,} ({wall / 3600:.2f} h so far{rate}; "
+            f"{meta.name})")
 
 
 def spec_label(spec: RunSpec) -> str:
@@ -908,6 +930,9 @@ def main() -> None:
                           "resumes from it")
     run.add_argument("--track-best", action="store_true",
                      help="also evaluate each OPPO checkpoint and report the best (optimistic)")
+    run.add_argument("--dry-run", action="store_true",
+                     help="list the runs to do, each with where it would begin (afresh or "
+                          "at its checkpoint), and stop")
     job = sub.add_parser("job")
     job.add_argument("spec")
     table = sub.add_parser("table", help="rewrite benchmarks/RESULTS.md")

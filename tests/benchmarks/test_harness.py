@@ -566,8 +566,10 @@ def test_an_interrupted_oppo_run_resumes_bit_exact_from_its_checkpoint(
         return learn(self, *args, **kwargs)
 
     monkeypatch.setattr(OPPO, "learn", interrupted)
+    assert harness.checkpoint_state(_spec()) == "starts afresh"
     with pytest.raises(KeyboardInterrupt):
         harness.train_resumably(_spec(), dataset, prefs, TINY)
+    assert harness.checkpoint_state(_spec()).startswith("resumes at step 20 of 30 (")
     final = _spec().final_model_file
     checkpoint = final.with_name(final.stem + ".ckpt.zip")
     assert not final.exists() and OPPO.load(checkpoint).num_timesteps == 20
@@ -580,6 +582,28 @@ def test_an_interrupted_oppo_run_resumes_bit_exact_from_its_checkpoint(
     assert torch.equal(whole.z_star, resumed.z_star)
     again, _ = harness.train_resumably(_spec(), dataset, prefs, TINY)  # finished: no training
     assert again.num_timesteps == 30
+
+
+def test_a_dry_run_lists_each_run_with_where_it_would_begin(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(harness, "RUNS", tmp_path / "runs")
+    monkeypatch.setattr(harness, "data_stamp", lambda dataset: ({"steps": 1}, None))
+    monkeypatch.setattr(harness, "cannot_run", lambda method, info: "")
+    baseline = _spec(method="iql+r")
+    meta = (harness.RUNS / "pointgoal-mixed" / f"iql+r-{baseline.run_tag()}").with_suffix(".json")
+    meta.parent.mkdir(parents=True)
+    meta.write_text(json.dumps({"steps": 30, "step": 20, "wall_s": 7200.0}))
+    launched = []
+    monkeypatch.setattr(harness, "launch", lambda *a: launched.append(a) or [])
+    monkeypatch.setattr(sys, "argv", [
+        "harness.py", "run", "--datasets", "pointgoal-mixed", "--methods", "oppo,iql+r",
+        "--seeds", "0", "--steps", "30", "--labels", "60", "--segment-len", "5",
+        "--scheduler", "local", "--results", str(tmp_path / "r.jsonl"), "--dry-run"])
+    harness.main()
+    out = capsys.readouterr().out
+    assert "2 runs to do" in out and not launched
+    assert "oppo pointgoal-mixed seed 0 labels 60: starts afresh" in out
+    assert ("iql+r pointgoal-mixed seed 0 labels 60: resumes at step 20 of 30 (2.00 h so far, "
+            "0.00278 steps/s; ") in out
 
 
 def test_track_best_keeps_the_best_checkpoint_evaluation(tmp_path, monkeypatch, dataset,
