@@ -895,7 +895,8 @@ def command_job(args: argparse.Namespace) -> None:
     print(json.dumps(run_job(RunSpec(**json.loads(args.spec)))))
 
 
-def main() -> None:
+def arguments() -> argparse.ArgumentParser:
+    """The command line: ``run``, ``job``, ``table``, ``aim`` and ``deploy``."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run what is missing from the results file")
@@ -947,7 +948,11 @@ def main() -> None:
     use.add_argument("--threads", type=int, default=1)
     for p in (run, table, use):
         p.add_argument("--results", type=Path, default=MAIN_RESULTS, help="the results file")
-    args = parser.parse_args()
+    return parser
+
+
+def main() -> None:
+    args = arguments().parse_args()
     if args.command == "run":
         command_run(args)
     elif args.command == "job":

@@ -41,12 +41,12 @@ def one_grid(scheduler: str, runs: int, seconds: float, folder: Path) -> float:
 
     harness.job_command = job_command
     harness.data_stamp = lambda dataset: ({"episodes": 1, "steps": 1}, "Hopper-v5")
-    args = argparse.Namespace(
-        methods="bc", datasets="hopper-medium", labels="1000", variant=None,
-        seeds=",".join(map(str, range(runs))), steps=1, preset="cpu", segment_len=20,
-        horizon=None, threads=1, checkpoint_every=0, track_best=False, results=results,
-        jobs=os.cpu_count() or 1, scheduler=scheduler, address=None, gpus_per_run=0.0,
-        device="cpu")
+    args = harness.arguments().parse_args([
+        "run", "--methods", "bc", "--datasets", "hopper-medium", "--labels", "1000",
+        "--seeds", ",".join(map(str, range(runs))), "--steps", "1", "--checkpoint-every", "0",
+        "--results", str(results), "--jobs", str(os.cpu_count() or 1),
+        "--scheduler", scheduler])
+    args.address = None  # Ray on this machine, whatever RAY_ADDRESS says
     started = time.perf_counter()
     harness.command_run(args)
     wall = time.perf_counter() - started

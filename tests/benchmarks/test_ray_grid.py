@@ -7,7 +7,6 @@ is retried, a failing run is one line and the grid goes on.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import signal
@@ -76,12 +75,11 @@ def grid(tmp_path, monkeypatch, seeds, behaviour=None, address=None, scheduler="
 
     monkeypatch.setattr(harness, "job_command", job_command)
     results = tmp_path / "results.jsonl"
-    args = argparse.Namespace(
-        methods="bc", datasets="hopper-medium", labels="1000", variant=None,
-        seeds=",".join(map(str, seeds)), steps=10, preset="cpu", segment_len=20, horizon=None,
-        threads=1, checkpoint_every=0, track_best=False, results=results, jobs=2,
-        scheduler=scheduler, address=address, gpus_per_run=0.0, device="cpu",
-        precision="auto")
+    args = harness.arguments().parse_args([
+        "run", "--methods", "bc", "--datasets", "hopper-medium", "--labels", "1000",
+        "--seeds", ",".join(map(str, seeds)), "--steps", "10", "--checkpoint-every", "0",
+        "--results", str(results), "--jobs", "2", "--scheduler", scheduler])
+    args.address = address  # whatever RAY_ADDRESS says
     return args, results, log
 
 
