@@ -701,7 +701,7 @@ def command_run(args: argparse.Namespace) -> None:
     for line in refused:
         print(line, flush=True)
     print(f"{len(specs)} runs to do", flush=True)
-    for spec in specs if len(specs) > 1 or args.dry_run else []:
+    for spec in specs:
         print(f"  {spec_label(spec)}: {checkpoint_state(spec)}", flush=True)
     if args.dry_run:
         return
