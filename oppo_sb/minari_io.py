@@ -154,9 +154,6 @@ def load_minari(spec: str) -> Any:
         "check the id with 'oppo-sb datasets list', or set MINARI_DATASETS_PATH")
 
 
-_REMOTE_HOSTS = {"hf": "HF_ENDPOINT", "gcp": "https://storage.googleapis.com"}
-
-
 def _unreachable_remote(timeout: float = 5.0) -> str | None:
     """Why Minari's remote cannot be reached, found in at most ``timeout`` seconds, or None
     when it may be: without it a machine with no network waits out the remote client's
@@ -168,16 +165,14 @@ def _unreachable_remote(timeout: float = 5.0) -> str | None:
     if os.environ.get("HF_HUB_OFFLINE", "").upper() in ("1", "ON", "YES", "TRUE"):
         return None
     remote = os.environ.get("MINARI_REMOTE", "hf://farama-minari")
-    endpoint = _REMOTE_HOSTS.get(remote.partition("://")[0])
-    if endpoint == "HF_ENDPOINT":
-        endpoint = os.environ.get("HF_ENDPOINT", "https://huggingface.co")
-    if endpoint is None:
-        return None
-    url = urlsplit(endpoint)
+    endpoint = {"hf": os.environ.get("HF_ENDPOINT", "https://huggingface.co"),
+                "gcp": "https://storage.googleapis.com"}.get(remote.partition("://")[0])
+    url = urlsplit(endpoint or "")
     if not url.hostname:
         return None
+    port = url.port or (80 if url.scheme == "http" else 443)
     try:
-        socket.create_connection((url.hostname, url.port or 443), timeout=timeout).close()
+        socket.create_connection((url.hostname, port), timeout=timeout).close()
     except OSError as exc:
         return f"no network: {remote} cannot be reached, {url.hostname}: {exc.strerror or exc}"
     return None

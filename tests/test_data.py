@@ -113,12 +113,21 @@ def test_no_network_is_found_before_the_clients_retries(minari_store, monkeypatc
     with pytest.raises(OPPOError, match=r", mirror.example: "):
         load_minari("minari:mujoco/hopper/nothing-v0")
     assert tried[-1][0] == ("mirror.example", 8443)
+    monkeypatch.setenv("MINARI_REMOTE", "gcp://a-bucket")
+    with pytest.raises(OPPOError, match=r"gcp://a-bucket cannot be reached, storage.googleapis"):
+        load_minari("minari:mujoco/hopper/nothing-v0")
+    assert tried[-1][0] == ("storage.googleapis.com", 443)
+    monkeypatch.setenv("MINARI_REMOTE", "s3://elsewhere")  # a kind it does not know: no look
+    with pytest.raises(OPPOError, match=r"\(no such remote dataset\)"):
+        load_minari("minari:mujoco/hopper/nothing-v0")
+    assert len(tried) == 3
+    monkeypatch.delenv("MINARI_REMOTE")
 
     # Behind a proxy only the client can tell: no direct connection is tried.
     monkeypatch.setenv("HTTPS_PROXY", "http://proxy.example:3128")
     monkeypatch.setattr(minari, "load_dataset", lambda *a, **k: "downloaded")
     assert load_minari("minari:mujoco/hopper/nothing-v0") == "downloaded"
-    assert len(tried) == 2
+    assert len(tried) == 3
 
 
 class ConnectError(Exception):
