@@ -759,9 +759,9 @@ class OPPO:
         them); ``print_system_info`` prints the versions and hardware the file was saved with
         beside this machine's. ``force_reset`` changes nothing: ``learn`` never steps an env,
         so there is no episode to reset."""
-        show = partial(_print_system_info, device=resolve_device(device))
-        values, weights, optimizer, source = read_declared(
-            path, FILE_FIELDS, on_data=show if print_system_info else None)
+        show = partial(_print_system_info, device=resolve_device(device)) \
+            if print_system_info else None
+        values, weights, optimizer, source = read_declared(path, FILE_FIELDS, on_data=show)
         custom = custom_objects or {}
         replaced = sorted(k for k in custom if k in values)
         values.update({k: custom[k] for k in replaced})
