@@ -197,6 +197,20 @@ class RunSpec:
         name = f"{self.method}{'[' + self.variant + ']' if self.variant else ''}"
         return RUNS / slug(self.dataset) / f"{name}-{self.run_tag()}.zip"
 
+    @property
+    def baseline_stem(self) -> Path:
+        """Where a d3rlpy baseline keeps its checkpoint and policy (suffixes added)."""
+        return RUNS / slug(self.dataset) / f"{self.method}-{self.run_tag()}"
+
+    @property
+    def progress_file(self) -> Path:
+        """A run's record of its checkpoint (steps done, seconds spent): OPPO's beside its
+        model file, a d3rlpy baseline's the ``.json`` beside its weights."""
+        if self.method in ("oppo", "oppo-a"):
+            final = self.final_model_file
+            return final.with_name(final.stem + ".progress.json")
+        return self.baseline_stem.with_suffix(".json")
+
 
 def load_results(path: Path) -> list[dict[str, Any]]:
     if not path.exists():
@@ -487,7 +501,7 @@ def train_resumably(spec: RunSpec, data: Any, prefs: Any, config: Any,
     from oppo_sb.training import train
 
     final = spec.final_model_file
-    progress_file = final.with_name(final.stem + ".progress.json")
+    progress_file = spec.progress_file
     progress: dict[str, Any] = {"wall_s": 0.0, "step": 0, "best": None}
     if progress_file.exists():
         progress = json.loads(progress_file.read_text())
@@ -555,7 +569,7 @@ def job_d3rlpy(spec: RunSpec) -> list[dict[str, Any]]:
            "--context-len", str(cfg.get("context_len", 20)),
            "--n-layer", str(cfg.get("n_layer", 3)), "--embed-dim", str(cfg.get("embed_dim", 128)),
            "--device", "cuda:0" if spec.device == "cuda" else "cpu:0"]
-    stem = RUNS / slug(spec.dataset) / f"{spec.method}-{spec.run_tag()}"
+    stem = spec.baseline_stem
     policy_file = stem.with_name(stem.name + ".pt")
     if spec.checkpoint_every:  # a rerun resumes from the last save, bit-exact
         cmd += ["--checkpoint", str(stem), "--checkpoint-every", str(spec.checkpoint_every)]
@@ -763,12 +777,7 @@ def command_run(args: argparse.Namespace) -> None:
 
 def checkpoint_state(spec: RunSpec) -> str:
     """Where a run would begin: afresh, or at its checkpoint (steps done, time spent)."""
-    if spec.method in ("oppo", "oppo-a"):
-        final = spec.final_model_file
-        meta = final.with_name(final.stem + ".progress.json")
-    else:  # d3rlpy_baselines.py's checkpoint: its .json beside the weights
-        meta = (RUNS / slug(spec.dataset) / f"{spec.method}-{spec.run_tag()}").with_suffix(
-            ".json")
+    meta = spec.progress_file
     try:
         progress = json.loads(meta.read_text())
         step, wall = int(progress["step"]), float(progress["wall_s"])
