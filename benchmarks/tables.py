@@ -456,10 +456,9 @@ def summary_section(rows: list[dict[str, Any]]) -> list[str]:
     datasets = sorted({r["dataset"] for r in plain})
     body = []
 
-    def add(claim: str, d: str, high: dict[str, Any], low: dict[str, Any]) -> None:
-        sides = {b: [select(plain, dataset=d, steps=b[0], preset=b[1], **side)
-                     for side in (high, low)]
-                 for b in sorted({(r["steps"], r["preset"]) for r in select(plain, dataset=d)})}
+    def add(claim: str, d: str, high: list[dict[str, Any]], low: list[dict[str, Any]]) -> None:
+        sides = {b: [select(side, steps=b[0], preset=b[1]) for side in (high, low)]
+                 for b in sorted({(r["steps"], r["preset"]) for r in high + low})}
         measured = [b for b, (a, c) in sides.items() if a and c]
         seeded = [b for b in measured
                   if min(len({r["seed"] for r in side}) for side in sides[b]) >= 2]
@@ -468,15 +467,25 @@ def summary_section(rows: list[dict[str, Any]]) -> list[str]:
             body.append([claim, d, f"{steps}, {preset}", verdict(a, b),
                          f"{cell(a)} against {cell(b)}"])
 
+    # table (a')'s other label sets: OPPO (any config) against IQL+r_psi on the same labels
+    other = [r for r in rows if r["labels"] != DEFAULT_LABELS or _other_horizon(r)]
+    label_sets = sorted({(r["dataset"], r["labels"], teacher(r), config_part(r["variant"]))
+                         for r in other if r["method"] == "oppo"})
     for claim, high, low, _ in CLAIMS:
         for d in datasets:
-            add(claim, d, {"method": high, "labels": DEFAULT_LABELS},
-                {"method": low, "labels": DEFAULT_LABELS})
+            add(claim, d, select(plain, dataset=d, method=high, labels=DEFAULT_LABELS),
+                select(plain, dataset=d, method=low, labels=DEFAULT_LABELS))
+        for d, n, h, v in label_sets if (high, low) == ("oppo", "iql+rpsi") else ():
+            same = [r for r in select(other, dataset=d, labels=n) if teacher(r) == h]
+            add(f"{claim} ({n} labels, {h}-step teacher" + (f"; OPPO {v}" if v else "") + ")",
+                d, [r for r in select(same, method="oppo") if config_part(r["variant"]) == v],
+                select(same, method="iql+rpsi"))
     for d in datasets:  # Table 6: the number of labels
         counts = sorted({r["labels"] for r in select(plain, dataset=d, method="oppo")})
         if len(counts) > 1:
             add(f"Table 6: {counts[-1]} labels > {counts[0]}", d,
-                {"method": "oppo", "labels": counts[-1]}, {"method": "oppo", "labels": counts[0]})
+                select(plain, dataset=d, method="oppo", labels=counts[-1]),
+                select(plain, dataset=d, method="oppo", labels=counts[0]))
     for d in datasets:
         body.extend(alpha_rows([r for r in rows if r["dataset"] == d and r["method"] == "oppo"
                                 and r["labels"] == DEFAULT_LABELS], d))
@@ -487,7 +496,9 @@ def summary_section(rows: list[dict[str, Any]]) -> list[str]:
            "holds where the first cell's spread lies wholly above the second's, does not "
            "hold where wholly below, and is not settled otherwise. A run whose variant only "
            "restates its dataset's config (`--variant alpha=0.5` where the YAML says 0.5) "
-           "counts as the default config. The paper trains 1e5 "
+           "counts as the default config; OPPO >= IQL+r_psi is also read on each other label "
+           "set of table (a'), both methods on those labels and OPPO in the config its row "
+           "names. The paper trains 1e5 "
            "gradient steps at the `paper` size; a verdict here is about the budget in its "
            "row, not the paper's.", ""]
     if not body:

@@ -654,6 +654,29 @@ def test_the_summary_compares_the_most_labels_with_the_fewest(tmp_path):
         "60.5 +- 0.5 (n=2) against 30.5 +- 0.5 (n=2) |" in summary
 
 
+def test_the_summary_compares_oppo_with_iql_rpsi_on_each_other_label_set(tmp_path):
+    def on(row, horizon):
+        return {**row, "horizon": horizon, "segment_len": 20}
+
+    rows = [_row("oppo", s, v) for s, v in enumerate((30.0, 31.0))]
+    rows += [_row("iql+rpsi", s, v) for s, v in enumerate((40.0, 41.0))]
+    rows += [on(_row("oppo", s, v, labels=50000, variant="alpha=0.05"), 200)
+             for s, v in enumerate((60.0, 62.0))]
+    rows += [on(_row("iql+rpsi", s, v, labels=50000), 200) for s, v in enumerate((40.0, 44.0))]
+    rows += [on(_row("iql+rpsi", s, 99.0, labels=50000), 20) for s in (0, 1)]  # other teacher
+    out = tmp_path / "RESULTS.md"
+    tables.write_tables(rows, out)
+    summary = out.read_text().split("## Summary")[1].split("## Budget")[0]
+    assert "| Table 3: OPPO >= IQL+r_psi | hopper-medium | 1000, cpu | does not hold |" in summary
+    assert "| Table 3: OPPO >= IQL+r_psi (50000 labels, 200-step teacher; OPPO alpha=0.05) | " \
+        "hopper-medium | 1000, cpu | holds | 61.0 +- 1.0 (n=2) against 42.0 +- 2.0 (n=2) |" \
+        in summary
+    assert "20-step teacher" not in summary  # OPPO did not run on those labels
+    lines = summary.splitlines()
+    assert lines.index(next(x for x in lines if "(50000 labels" in x)) == 1 + lines.index(
+        next(x for x in lines if x.startswith("| Table 3: OPPO >= IQL+r_psi | ")))
+
+
 def test_the_summary_names_the_best_alpha_and_whether_it_is_settled(tmp_path):
     # hopper-medium's YAML says alpha 0.5: the default runs are that alpha
     rows = [_row("oppo", s, v) for s, v in enumerate((60.0, 62.0, 61.0))]
