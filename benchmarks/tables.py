@@ -579,34 +579,56 @@ def aim_rows(source: str, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     default config and labels."""
     plain = [r for r in rows if shown_variant(r) == "" and r["labels"] == DEFAULT_LABELS
              and "success_rate" not in r]
+    return [a for d in sorted({r["dataset"] for r in plain})
+            if (a := _standing(source, d, select(plain, dataset=d)))]
+
+
+def other_label_aim_rows(source: str, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """:func:`aim_rows` on each other label set that OPPO ran (table a'): OPPO in its row's
+    config, IQL+r_psi and OPPO's z_low on the same labels."""
+    other = [{**r, "variant": shown_variant(r)} for r in rows
+             if (r["labels"] != DEFAULT_LABELS or _other_horizon(r)) and "success_rate" not in r]
+    keys = sorted({(r["dataset"], r["labels"], teacher(r), config_part(r["variant"]))
+                   for r in other if r["method"] == "oppo"})
     out = []
-    for d in sorted({r["dataset"] for r in plain}):
-        oppo = [r for r in select(plain, dataset=d, method="oppo") if "context_use" in r]
-        budgets = sorted({(r["steps"], r["preset"]) for r in oppo}
-                         & {(r["steps"], r["preset"]) for r in select(plain, dataset=d,
-                                                                      method="iql+rpsi")})
-        if not budgets:
-            continue
-        steps, preset = budgets[-1]
-        here = select(plain, dataset=d, steps=steps, preset=preset)
-        mine = [r for r in oppo if (r["steps"], r["preset"]) == (steps, preset)]
-        own = float(np.mean([r["context_use"]["own"] for r in mine]))
-        shuffled = float(np.mean([r["context_use"]["shuffled"] for r in mine]))
-        low = select(here, method="oppo@z_low")
-        out.append({"source": source, "dataset": d, "steps": steps, "preset": preset,
-                    "lower": 1 - own / shuffled, "own": own, "shuffled": shuffled,
-                    "z_low": verdict(mine, low) if low else "-",
-                    "rpsi": verdict(mine, select(here, method="iql+rpsi")),
-                    "cells": f"{cell(mine)} against {cell(select(here, method='iql+rpsi'))}"})
+    for d, n, h, v in keys:
+        same = [r for r in select(other, dataset=d, labels=n) if teacher(r) == h and (
+            r["method"] == "iql+rpsi" or config_part(r["variant"]) == v)]
+        if a := _standing(source, d, same):
+            out.append({**a, "labels": f"{n}, {h}-step teacher" + (f"; OPPO {v}" if v else "")})
     return out
+
+
+def _standing(source: str, d: str, here: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """One dataset's aim figures from ``here`` (its rows of one config and label set) at the
+    longest budget with both OPPO (with table f's figures) and IQL+r_psi, or None."""
+    oppo = [r for r in select(here, method="oppo") if "context_use" in r]
+    budgets = sorted({(r["steps"], r["preset"]) for r in oppo}
+                     & {(r["steps"], r["preset"]) for r in select(here, method="iql+rpsi")})
+    if not budgets:
+        return None
+    steps, preset = budgets[-1]
+    here = select(here, steps=steps, preset=preset)
+    mine = [r for r in oppo if (r["steps"], r["preset"]) == (steps, preset)]
+    own = float(np.mean([r["context_use"]["own"] for r in mine]))
+    shuffled = float(np.mean([r["context_use"]["shuffled"] for r in mine]))
+    low = select(here, method="oppo@z_low")
+    return {"source": source, "dataset": d, "steps": steps, "preset": preset,
+            "lower": 1 - own / shuffled, "own": own, "shuffled": shuffled,
+            "z_low": verdict(mine, low) if low else "-",
+            "rpsi": verdict(mine, select(here, method="iql+rpsi")),
+            "cells": f"{cell(mine)} against {cell(select(here, method='iql+rpsi'))}"}
 
 
 def aim_section(results: dict[str, list[dict[str, Any]]]) -> list[str]:
     """The aim (at >= AIM_STEPS steps: the policy reads z, z* > z_low on every dataset, OPPO
     >= IQL+r_psi on at least 4 of the 6 MuJoCo datasets) against every results file's rows."""
+    def order(a: dict[str, Any]) -> tuple[Any, ...]:
+        return (AIM_DATASETS.index(a["dataset"]) if a["dataset"] in AIM_DATASETS
+                else len(AIM_DATASETS), a["dataset"], a["source"], a.get("labels", ""))
+
     found = sorted((a for source, rows in results.items() for a in aim_rows(source, rows)),
-                   key=lambda a: (AIM_DATASETS.index(a["dataset"]) if a["dataset"] in
-                                  AIM_DATASETS else len(AIM_DATASETS), a["dataset"], a["source"]))
+                   key=order)
     body = [[a["dataset"], f"`{a['source']}`", f"{a['steps']}, {a['preset']}",
              f"{a['own']:.4f} / {a['shuffled']:.4f} ({a['lower']:.0%} lower)", a["z_low"],
              a["rpsi"], a["cells"]] for a in found]
@@ -647,6 +669,19 @@ def aim_section(results: dict[str, list[dict[str, Any]]]) -> list[str]:
               f"{sum(a['lower'] >= AIM_READS_Z for a in reads)} of {len(reads)} rows and z* > "
               f"z_low holds on {sum(a['z_low'] == 'holds' for a in reads)} of {len(reads)}. "
               f"The aim is {'met' if _aim_met(reads) else 'not met'}.", ""]
+    other = sorted((a for source, rows in results.items()
+                    for a in other_label_aim_rows(source, rows)), key=order)
+    if other:
+        lines += ["## The same figures on other label sets", "",
+                  "Each OPPO config and label set of table (a') (the public code's teacher "
+                  "scores the 200 steps from a segment's start), against IQL+r_psi on the same "
+                  "labels; not counted above, which reads the default config and labels.", "",
+                  *markdown(["dataset", "results", "labels", "budget", "own / shuffled z error",
+                             "z* > z_low", "OPPO >= IQL+r_psi", "cells"],
+                            [[a["dataset"], f"`{a['source']}`", a["labels"],
+                              f"{a['steps']}, {a['preset']}",
+                              f"{a['own']:.4f} / {a['shuffled']:.4f} ({a['lower']:.0%} lower)",
+                              a["z_low"], a["rpsi"], a["cells"]] for a in other]), ""]
     return lines
 
 
