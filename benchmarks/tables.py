@@ -87,6 +87,22 @@ def teacher(row: dict[str, Any]) -> int:
     return _other_horizon(row) or row.get("segment_len", 20)
 
 
+def other_label_sets(rows: Iterable[dict[str, Any]]) -> list[tuple[str, int, int, str]]:
+    """Table (a')'s keys: each (dataset, labels, teacher's horizon, OPPO's config) that OPPO
+    ran on labels other than the default ones (another count or another teacher)."""
+    return sorted({(r["dataset"], r["labels"], teacher(r), config_part(r["variant"]))
+                   for r in rows if r["method"] == "oppo"
+                   and (r["labels"] != DEFAULT_LABELS or _other_horizon(r))})
+
+
+def on_label_set(rows: Iterable[dict[str, Any]], dataset: str, labels: int, horizon: int,
+                 config: str) -> list[dict[str, Any]]:
+    """The rows of ``dataset`` on those labels (``labels`` pairs from the ``horizon``-step
+    teacher): IQL+r_psi's whatever its variant, every other method's in OPPO's ``config``."""
+    return [r for r in select(rows, dataset=dataset, labels=labels) if teacher(r) == horizon
+            and (r["method"] == "iql+rpsi" or config_part(r["variant"]) == config)]
+
+
 def cell(rows: Sequence[dict[str, Any]]) -> str:
     scores = [r["normalized"] for r in rows if r.get("normalized") is not None]
     if not scores:
@@ -187,24 +203,18 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str,
     used = [r for r in rows if r["method"] in ("oppo", "iql+rpsi")
             and (r["labels"] != DEFAULT_LABELS or _other_horizon(r))]
     if used:
-        labelled = {(r["dataset"], r["labels"], teacher(r), config_part(r["variant"]))
-                    for r in used if r["method"] == "oppo"}
+        labelled = set(other_label_sets(used))
         # A label set only IQL+r_psi ran gets a row of its own; otherwise it shares OPPO's.
         label_sets = {(r["dataset"], r["labels"], teacher(r)) for r in used}
         label_keys = sorted(labelled | {(*label_set, "") for label_set in
                                         label_sets - {key[:3] for key in labelled}})
 
-        def same_labels(d: str, n: int, h: int, method: str) -> list[dict[str, Any]]:
-            return [r for r in select(used, dataset=d, labels=n, method=method)
-                    if teacher(r) == h]
-
         block("(a') OPPO against the two-step pipeline on other label sets",
               ["dataset", "labels", "teacher's horizon", "OPPO's variant", "OPPO",
                "IQL+r_psi"],
               [[d, str(n), str(h), v or "-",
-                cell([r for r in same_labels(d, n, h, "oppo")
-                      if config_part(r["variant"]) == v]),
-                cell(same_labels(d, n, h, "iql+rpsi"))] for d, n, h, v in label_keys],
+                *(cell(select(on_label_set(used, d, n, h, v), method=m))
+                  for m in ("oppo", "iql+rpsi"))] for d, n, h, v in label_keys],
               used, "Both methods on the same scripted labels, other than table (a)'s "
               f"{DEFAULT_LABELS} scored by each segment's own return: the teacher's horizon is "
               "how many steps from a segment's start its score sums (the public code's "
@@ -467,19 +477,15 @@ def summary_section(rows: list[dict[str, Any]]) -> list[str]:
             body.append([claim, d, f"{steps}, {preset}", verdict(a, b),
                          f"{cell(a)} against {cell(b)}"])
 
-    # table (a')'s other label sets: OPPO (any config) against IQL+r_psi on the same labels
-    other = [r for r in rows if r["labels"] != DEFAULT_LABELS or _other_horizon(r)]
-    label_sets = sorted({(r["dataset"], r["labels"], teacher(r), config_part(r["variant"]))
-                         for r in other if r["method"] == "oppo"})
+    label_sets = other_label_sets(rows)  # table (a')'s: OPPO in any config
     for claim, high, low, _ in CLAIMS:
         for d in datasets:
             add(claim, d, select(plain, dataset=d, method=high, labels=DEFAULT_LABELS),
                 select(plain, dataset=d, method=low, labels=DEFAULT_LABELS))
         for d, n, h, v in label_sets if (high, low) == ("oppo", "iql+rpsi") else ():
-            same = [r for r in select(other, dataset=d, labels=n) if teacher(r) == h]
+            same = on_label_set(rows, d, n, h, v)
             add(f"{claim} ({n} labels, {h}-step teacher" + (f"; OPPO {v}" if v else "") + ")",
-                d, [r for r in select(same, method="oppo") if config_part(r["variant"]) == v],
-                select(same, method="iql+rpsi"))
+                d, select(same, method="oppo"), select(same, method="iql+rpsi"))
     for d in datasets:  # Table 6: the number of labels
         counts = sorted({r["labels"] for r in select(plain, dataset=d, method="oppo")})
         if len(counts) > 1:
@@ -586,15 +592,10 @@ def aim_rows(source: str, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 def other_label_aim_rows(source: str, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """:func:`aim_rows` on each other label set that OPPO ran (table a'): OPPO in its row's
     config, IQL+r_psi and OPPO's z_low on the same labels."""
-    other = [{**r, "variant": shown_variant(r)} for r in rows
-             if (r["labels"] != DEFAULT_LABELS or _other_horizon(r)) and "success_rate" not in r]
-    keys = sorted({(r["dataset"], r["labels"], teacher(r), config_part(r["variant"]))
-                   for r in other if r["method"] == "oppo"})
+    shown = [{**r, "variant": shown_variant(r)} for r in rows if "success_rate" not in r]
     out = []
-    for d, n, h, v in keys:
-        same = [r for r in select(other, dataset=d, labels=n) if teacher(r) == h and (
-            r["method"] == "iql+rpsi" or config_part(r["variant"]) == v)]
-        if a := _standing(source, d, same):
+    for d, n, h, v in other_label_sets(shown):
+        if a := _standing(source, d, on_label_set(shown, d, n, h, v)):
             out.append({**a, "labels": f"{n}, {h}-step teacher" + (f"; OPPO {v}" if v else "")})
     return out
 
