@@ -486,12 +486,17 @@ def summary_section(rows: list[dict[str, Any]]) -> list[str]:
             same = on_label_set(rows, d, n, h, v)
             add(f"{claim} ({n} labels, {h}-step teacher" + (f"; OPPO {v}" if v else "") + ")",
                 d, select(same, method="oppo"), select(same, method="iql+rpsi"))
-    for d in datasets:  # Table 6: the number of labels
-        counts = sorted({r["labels"] for r in select(plain, dataset=d, method="oppo")})
-        if len(counts) > 1:
-            add(f"Table 6: {counts[-1]} labels > {counts[0]}", d,
-                select(plain, dataset=d, method="oppo", labels=counts[-1]),
-                select(plain, dataset=d, method="oppo", labels=counts[0]))
+    for d in sorted({r["dataset"] for r in rows}):  # Table 6: labels, all else the same
+        oppo = select(rows, dataset=d, method="oppo")
+        for h, v in sorted({(_other_horizon(r) or 0, config_part(r["variant"])) for r in oppo}):
+            same = [r for r in oppo
+                    if (_other_horizon(r) or 0) == h and config_part(r["variant"]) == v]
+            counts = sorted({r["labels"] for r in same})
+            named = [f"{h}-step teacher"] * bool(h) + [f"OPPO {v}"] * bool(v)
+            if len(counts) > 1:
+                add(f"Table 6: {counts[-1]} labels > {counts[0]}"
+                    + (f" ({'; '.join(named)})" if named else ""), d,
+                    select(same, labels=counts[-1]), select(same, labels=counts[0]))
     for d in datasets:
         body.extend(alpha_rows([r for r in rows if r["dataset"] == d and r["method"] == "oppo"
                                 and r["labels"] == DEFAULT_LABELS], d))
@@ -504,7 +509,8 @@ def summary_section(rows: list[dict[str, Any]]) -> list[str]:
            "restates its dataset's config (`--variant alpha=0.5` where the YAML says 0.5) "
            "counts as the default config; OPPO >= IQL+r_psi is also read on each other label "
            "set of table (a'), both methods on those labels and OPPO in the config its row "
-           "names. The paper trains 1e5 "
+           "names, and Table 6 compares label counts only between OPPO runs of one config "
+           "labelled by one teacher. The paper trains 1e5 "
            "gradient steps at the `paper` size; a verdict here is about the budget in its "
            "row, not the paper's.", ""]
     if not body:

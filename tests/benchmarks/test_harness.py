@@ -635,7 +635,7 @@ def test_the_summary_marks_each_claim_at_its_longest_budget(tmp_path):
     # the single-seed longest budget is shown next to the longest one with two seeds
     assert "| Table 3: OPPO >= DT+r | hopper-medium | 1000, cpu | holds |" in summary
     assert summary.count("| Table 4: OPPO > OPPO-a |") == 1
-    assert "Table 6" not in summary  # one label count only
+    assert "| Table 6" not in summary  # one label count only
     assert tables.verdict(rows[:2], rows[2:4]) == "holds"
     assert tables.verdict(rows[2:4], rows[:2]) == "does not hold"
     assert text.index("## Summary") < text.index("## Budget")
@@ -652,6 +652,22 @@ def test_the_summary_compares_the_most_labels_with_the_fewest(tmp_path):
     summary = out.read_text().split("## Summary")[1].split("## Budget")[0]
     assert "| Table 6: 50000 labels > 500 | hopper-medium | 1000, cpu | holds | " \
         "60.5 +- 0.5 (n=2) against 30.5 +- 0.5 (n=2) |" in summary
+
+
+def test_the_summary_compares_label_counts_only_on_one_teacher_and_one_config(tmp_path):
+    def on(row, horizon):
+        return {**row, "horizon": horizon, "segment_len": 20}
+
+    rows = [_row("oppo", s, v, variant="alpha=0.05") for s, v in enumerate((20.0, 21.0))]
+    rows += [on(_row("oppo", s, v, labels=n, variant="alpha=0.05"), 200) for n, values in
+             ((5000, (30.0, 32.0)), (50000, (60.0, 62.0))) for s, v in enumerate(values)]
+    out = tmp_path / "RESULTS.md"
+    tables.write_tables(rows, out)
+    summary = out.read_text().split("## Summary")[1].split("## Budget")[0]
+    assert "| Table 6: 50000 labels > 5000 (200-step teacher; OPPO alpha=0.05) | hopper-medium " \
+        "| 1000, cpu | holds | 61.0 +- 1.0 (n=2) against 31.0 +- 1.0 (n=2) |" in summary
+    # the 1000 labels came from another teacher: no line pits them against either count
+    assert summary.count("| Table 6:") == 1
 
 
 def test_the_summary_compares_oppo_with_iql_rpsi_on_each_other_label_set(tmp_path):
