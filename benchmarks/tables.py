@@ -487,10 +487,10 @@ def summary_section(rows: list[dict[str, Any]]) -> list[str]:
             add(f"{claim} ({n} labels, {h}-step teacher" + (f"; OPPO {v}" if v else "") + ")",
                 d, select(same, method="oppo"), select(same, method="iql+rpsi"))
     for d in sorted({r["dataset"] for r in rows}):  # Table 6: labels, all else the same
-        oppo = select(rows, dataset=d, method="oppo")
-        for h, v in sorted({(_other_horizon(r) or 0, config_part(r["variant"])) for r in oppo}):
-            same = [r for r in oppo
-                    if (_other_horizon(r) or 0) == h and config_part(r["variant"]) == v]
+        groups: dict[tuple[int, str], list[dict[str, Any]]] = defaultdict(list)
+        for r in select(rows, dataset=d, method="oppo"):
+            groups[(_other_horizon(r) or 0, config_part(r["variant"]))].append(r)
+        for (h, v), same in sorted(groups.items()):
             counts = sorted({r["labels"] for r in same})
             named = [f"{h}-step teacher"] * bool(h) + [f"OPPO {v}"] * bool(v)
             if len(counts) > 1:
