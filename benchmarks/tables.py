@@ -81,6 +81,13 @@ def config_part(variant: str) -> str:
     return ",".join(v for v in variant.split(",") if v and not v.startswith("horizon="))
 
 
+def label_set_name(labels: int | None, horizon: int | None, variant: str) -> str:
+    """A label set as the summary and AIM.md name it: "N labels, H-step teacher; OPPO v",
+    each part only where given."""
+    counted = [f"{labels} labels"] * bool(labels) + [f"{horizon}-step teacher"] * bool(horizon)
+    return "; ".join([", ".join(counted)] * bool(counted) + [f"OPPO {variant}"] * bool(variant))
+
+
 def teacher(row: dict[str, Any]) -> int:
     """How many steps from a segment's start the row's labels scored (rows older than the
     ``segment_len`` field were labelled with the harness's 20-step segments)."""
@@ -484,18 +491,18 @@ def summary_section(rows: list[dict[str, Any]]) -> list[str]:
                 select(plain, dataset=d, method=low, labels=DEFAULT_LABELS))
         for d, n, h, v in label_sets if (high, low) == ("oppo", "iql+rpsi") else ():
             same = on_label_set(rows, d, n, h, v)
-            add(f"{claim} ({n} labels, {h}-step teacher" + (f"; OPPO {v}" if v else "") + ")",
-                d, select(same, method="oppo"), select(same, method="iql+rpsi"))
+            add(f"{claim} ({label_set_name(n, h, v)})", d, select(same, method="oppo"),
+                select(same, method="iql+rpsi"))
     for d in sorted({r["dataset"] for r in rows}):  # Table 6: labels, all else the same
         groups: dict[tuple[int, str], list[dict[str, Any]]] = defaultdict(list)
         for r in select(rows, dataset=d, method="oppo"):
             groups[(_other_horizon(r) or 0, config_part(r["variant"]))].append(r)
         for (h, v), same in sorted(groups.items()):
             counts = sorted({r["labels"] for r in same})
-            named = [f"{h}-step teacher"] * bool(h) + [f"OPPO {v}"] * bool(v)
+            named = label_set_name(None, h, v)
             if len(counts) > 1:
                 add(f"Table 6: {counts[-1]} labels > {counts[0]}"
-                    + (f" ({'; '.join(named)})" if named else ""), d,
+                    + (f" ({named})" if named else ""), d,
                     select(same, labels=counts[-1]), select(same, labels=counts[0]))
     for d in datasets:
         body.extend(alpha_rows([r for r in rows if r["dataset"] == d and r["method"] == "oppo"
@@ -602,7 +609,7 @@ def other_label_aim_rows(source: str, rows: list[dict[str, Any]]) -> list[dict[s
     out = []
     for d, n, h, v in other_label_sets(shown):
         if a := _standing(source, d, on_label_set(shown, d, n, h, v)):
-            out.append({**a, "labels": f"{n}, {h}-step teacher" + (f"; OPPO {v}" if v else "")})
+            out.append({**a, "labels": label_set_name(n, h, v)})
     return out
 
 
