@@ -928,9 +928,9 @@ def test_the_aim_lists_other_label_sets_apart_and_does_not_count_them(tmp_path):
     assert "| hopper-medium | `a.jsonl` | 30000, cpu | 0.1000 / 0.2000 (50% lower) | - " \
            "| does not hold | 20.5 +- 0.5 (n=2) against 30.5 +- 0.5 (n=2) |" in main
     assert "At >= 30000 steps: OPPO >= IQL+r_psi holds on 0 of 6 datasets" in main
-    assert "| hopper-medium | `a.jsonl` | 50000 labels, 200-step teacher; OPPO alpha=0.05 | 30000, " \
-           "cpu | 0.1200 / 0.2000 (40% lower) | holds | holds | 60.5 +- 0.5 (n=2) against " \
-           "40.5 +- 0.5 (n=2) |" in other
+    assert "| hopper-medium | `a.jsonl` | 50000 labels, 200-step teacher; OPPO alpha=0.05 | " \
+           "30000, cpu | 0.1200 / 0.2000 (40% lower) | holds | holds | 60.5 +- 0.5 (n=2) " \
+           "against 40.5 +- 0.5 (n=2) |" in other
 
 
 def test_the_committed_aim_is_what_the_harness_writes_from_the_committed_rows(tmp_path):
