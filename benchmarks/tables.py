@@ -499,8 +499,8 @@ def summary_section(rows: list[dict[str, Any]]) -> list[str]:
             groups[(_other_horizon(r) or 0, config_part(r["variant"]))].append(r)
         for (h, v), same in sorted(groups.items()):
             counts = sorted({r["labels"] for r in same})
-            named = label_set_name(None, h, v)
             if len(counts) > 1:
+                named = label_set_name(None, h, v)
                 add(f"Table 6: {counts[-1]} labels > {counts[0]}"
                     + (f" ({named})" if named else ""), d,
                     select(same, labels=counts[-1]), select(same, labels=counts[0]))
