@@ -399,6 +399,8 @@ def job_oppo(spec: RunSpec) -> list[dict[str, Any]]:
                              "context_use": dataclasses.asdict(context_use(model, data))}
     if progress.get("best") is not None:
         extra["best_eval"] = progress["best"]
+    if progress.get("curve"):
+        extra["eval_curve"] = progress["curve"]
     if successes is not None:
         extra["success_rate"] = float(successes.mean())
     rows = [_score_row(spec, spec.method, returns.tolist(), wall, data.ref_scores, **extra),
@@ -418,7 +420,7 @@ def job_oppo(spec: RunSpec) -> list[dict[str, Any]]:
                 print(f"no figure: {exc}", file=sys.stderr)
                 picture = None
             base = {k: v for k, v in rows[0].items()
-                    if k not in ("success_rate", "context_use", "best_eval")}
+                    if k not in ("success_rate", "context_use", "best_eval", "eval_curve")}
             rows.append({**base, "method": "zspace", "percentile": space.percentile,
                          "near_return": space.near_return(),
                          "mean_window_return": float(space.returns.mean()),
@@ -494,7 +496,10 @@ def train_resumably(spec: RunSpec, data: Any, prefs: Any, config: Any,
     checkpoint, bit-exact (``learn(reset_num_timesteps=False)`` restores every RNG). With
     ``track_best`` each checkpoint is also evaluated and the best score kept (the public
     code reports that best-so-far figure; it is optimistic: the best of many noisy
-    evaluations). Returns the final model and {"wall_s", "step", "best"}."""
+    evaluations), and every evaluation is listed as [step, normalised score] in "curve"
+    (raw without reference scores), so a decline after the best can be told from the luck
+    of one evaluation. Returns the final model and {"wall_s", "step", "best", "curve"}
+    ("curve" only with ``track_best``)."""
     from oppo_sb import OPPO
     from oppo_sb.envs.evaluation import evaluate_returns
     from oppo_sb.minari_io import normalized_score
@@ -525,10 +530,13 @@ def train_resumably(spec: RunSpec, data: Any, prefs: Any, config: Any,
             returns = evaluate_returns(model, env_id, EVAL_EPISODES, EVAL_SEED,
                                        n_envs=EVAL_EPISODES)
             score = float(returns.mean())
+            normalized = normalized_score(score, data.ref_scores)
             best = progress["best"]
             if best is None or score > best["score"]:
                 progress["best"] = {"step": model.num_timesteps, "score": score,
-                                    "normalized": normalized_score(score, data.ref_scores)}
+                                    "normalized": normalized}
+            progress.setdefault("curve", []).append(
+                [model.num_timesteps, score if normalized is None else normalized])
         write_atomically(progress_file, json.dumps(progress))
 
     model = train(data, prefs, config, spec.steps, final, seed=spec.seed,

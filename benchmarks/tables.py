@@ -301,14 +301,18 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str,
     tracked = [r for r in rows if r.get("best_eval") and r["method"] != "zspace"]
     if tracked:
         block("(h) Final policy against the best evaluation seen during training",
-              ["dataset", "method", "labels", "variant", "seed", "final", "best (step)"],
+              ["dataset", "method", "labels", "variant", "seed", "final", "best (step)",
+               "mean evaluation, first half / second half"],
               [[r["dataset"], NAMES.get(r["method"], r["method"]), str(r["labels"]),
                 r["variant"] or "-", str(r["seed"]), f"{r['normalized']:.1f}",
-                f"{r['best_eval']['normalized']:.1f} ({r['best_eval']['step']})"]
-               for r in tracked], tracked,
+                f"{r['best_eval']['normalized']:.1f} ({r['best_eval']['step']})",
+                curve_halves(r)] for r in tracked], tracked,
               "Runs with `--track-best` evaluate every checkpoint; the best of those noisy "
               "evaluations is optimistic (the public code reports it), the final policy is "
-              "what the other tables show.")
+              "what the other tables show. The last column averages the checkpoint "
+              "evaluations of the run's first and second half of steps (the final one "
+              "included), so a decline after an early best is told from one lucky "
+              "evaluation (rows made before runs kept every evaluation show -).")
     ordered = [r for r in rows if r["method"] == "prefs"]
     if ordered:
         block(ORDERING_TITLE, *ordering_table(ordered), ordered, ordering_note(ordered))
@@ -325,6 +329,19 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str,
               f"[png]({r['figure']})" if r.get("figure") else "-"] for r in spaces]))
         out.append("")
     return out
+
+
+def curve_halves(row: dict[str, Any]) -> str:
+    """Mean of a run's checkpoint evaluations over its first and second half of steps."""
+    curve = row.get("eval_curve")
+    if not curve:
+        return "-"
+    half = row["steps"] / 2
+    first = [v for step, v in curve if step <= half]
+    second = [v for step, v in curve if step > half]
+    if not first or not second:
+        return "-"
+    return f"{sum(first) / len(first):.1f} / {sum(second) / len(second):.1f}"
 
 
 MANIPULATION_CONTEXTS = ("", "@z_high", "@z_low", "@z_high_traj", "@z_low_traj",

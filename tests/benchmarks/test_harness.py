@@ -617,6 +617,10 @@ def test_track_best_keeps_the_best_checkpoint_evaluation(tmp_path, monkeypatch, 
     _, progress = harness.train_resumably(_spec(track_best=True), dataset, prefs, TINY,
                                           "oppo_sb/PointGoal-v0")
     assert progress["best"]["step"] == 20 and progress["best"]["score"] == -10.0
+    from oppo_sb.minari_io import normalized_score
+
+    assert progress["curve"] == [[step, normalized_score(score, dataset.ref_scores)]
+                                 for step, score in ((10, -30.0), (20, -10.0), (30, -20.0))]
 
 
 def test_the_summary_marks_each_claim_at_its_longest_budget(tmp_path):
@@ -736,7 +740,12 @@ def test_tracked_runs_show_final_and_best_apart(tmp_path):
     out = tmp_path / "RESULTS.md"
     tables.write_tables([row], out)
     text = out.read_text()
-    assert "| hopper-medium | OPPO | 1000 | alpha=0.05 | 0 | 20.0 | 31.3 (1000) |" in text
+    assert "| hopper-medium | OPPO | 1000 | alpha=0.05 | 0 | 20.0 | 31.3 (1000) | - |" in text
+    # every evaluation kept: the halves of the run's steps are averaged apart
+    curved = {**row, "eval_curve": [[10000, 30.0], [15000, 32.0], [20000, 20.0],
+                                    [30000, 18.0]]}
+    tables.write_tables([curved], out)
+    assert "| 0 | 20.0 | 31.3 (1000) | 31.0 / 19.0 |" in out.read_text()
     assert "--datasets  " not in text  # tables without rows print no reproduce line
     # a z-space row copied from that run (as rows made before the fix did) is no second run
     space = {**row, "method": "zspace", "percentile": 99.0, "near_return": 1.0,
