@@ -499,7 +499,7 @@ def train_resumably(spec: RunSpec, data: Any, prefs: Any, config: Any,
     evaluations), and every evaluation is listed as [step, normalised score] in "curve"
     (raw without reference scores), so a decline after the best can be told from the luck
     of one evaluation. Returns the final model and {"wall_s", "step", "best", "curve"}
-    ("curve" only with ``track_best``)."""
+    ("curve" only with ``track_best``, and only for a run that kept it from its start)."""
     from oppo_sb import OPPO
     from oppo_sb.envs.evaluation import evaluate_returns
     from oppo_sb.minari_io import normalized_score
@@ -508,6 +508,8 @@ def train_resumably(spec: RunSpec, data: Any, prefs: Any, config: Any,
     final = spec.final_model_file
     progress_file = spec.progress_file
     progress: dict[str, Any] = {"wall_s": 0.0, "step": 0, "best": None}
+    if spec.track_best:  # from the first step only: a curve begun midway has no first half
+        progress["curve"] = []
     if progress_file.exists():
         progress = json.loads(progress_file.read_text())
         began = progress.get("precision", "fp32")  # files older than the field
@@ -535,8 +537,9 @@ def train_resumably(spec: RunSpec, data: Any, prefs: Any, config: Any,
             if best is None or score > best["score"]:
                 progress["best"] = {"step": model.num_timesteps, "score": score,
                                     "normalized": normalized}
-            progress.setdefault("curve", []).append(
-                [model.num_timesteps, score if normalized is None else normalized])
+            if "curve" in progress:  # absent when resuming a run begun before curves
+                progress["curve"].append(
+                    [model.num_timesteps, score if normalized is None else normalized])
         write_atomically(progress_file, json.dumps(progress))
 
     model = train(data, prefs, config, spec.steps, final, seed=spec.seed,

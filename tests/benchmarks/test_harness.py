@@ -622,6 +622,13 @@ def test_track_best_keeps_the_best_checkpoint_evaluation(tmp_path, monkeypatch, 
     assert progress["curve"] == [[step, normalized_score(score, dataset.ref_scores)]
                                  for step, score in ((10, -30.0), (20, -10.0), (30, -20.0))]
 
+    # a run begun before curves were kept resumes without one (no half-covered first half)
+    spec = _spec(track_best=True, steps=40)
+    spec.progress_file.write_text(json.dumps({"wall_s": 1.0, "step": 0, "best": None}))
+    scores = iter([-5.0] * 4)
+    _, progress = harness.train_resumably(spec, dataset, prefs, TINY, "oppo_sb/PointGoal-v0")
+    assert progress["best"]["score"] == -5.0 and "curve" not in progress
+
 
 def test_the_summary_marks_each_claim_at_its_longest_budget(tmp_path):
     rows = [_row("oppo", s, v) for s, v in enumerate((60.0, 62.0))]
