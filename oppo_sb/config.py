@@ -24,7 +24,8 @@ class OPPOConfig:
     level, except walker2d-medium, where 0.5 led at 2,000 steps). At 10,000 steps on
     walker2d-medium, three seeds each, 0.05, 0.1 and 0.5 are not told apart (the seed
     spreads of ``RESULTS-xeon.md``'s table e overlap, 0.5 highest on the mean); the
-    30,000-step comparison on hopper-medium-replay has one or two seeds per value so far.
+    30,000-step comparison on hopper-medium-replay has three seeds of 0.5 and one each of
+    0.05 and 0.1 so far (``benchmarks/RESULTS-epyc3.md`` table e, 0.5 ahead on the mean).
     The code's ``z_dim=8`` did not beat 16.
     Setting ``alpha=0`` gives the paper's "OPPO-a" ablation: the encoder gets no preference
     gradient, while ``z*`` is still learned by its own optimiser.
