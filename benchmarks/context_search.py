@@ -15,15 +15,10 @@ teacher ranks by) and its score says whether that return points at the good cont
 
 from __future__ import annotations
 
-import argparse
-
 import numpy as np
-import torch
-from harness import EVAL_SEED, context_returns  # benchmarks/harness.py
+from harness import EVAL_SEED, context_returns, load_saved_model, saved_model_parser
 
-from oppo_sb import OPPO
-from oppo_sb.errors import OPPOError
-from oppo_sb.minari_io import as_trajectory_dataset, normalized_score
+from oppo_sb.minari_io import normalized_score
 
 
 def _ranks(values: np.ndarray) -> np.ndarray:
@@ -31,24 +26,16 @@ def _ranks(values: np.ndarray) -> np.ndarray:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--dataset", required=True, help="a local Minari id or alias")
-    parser.add_argument("--model", required=True, help="a saved OPPO model file")
+    parser = saved_model_parser(__doc__.split("\n\n")[0], 2000,
+                                "first env seed of the choice (the report uses 1000-1009)")
     parser.add_argument("--episodes", type=int, default=5,
                         help="the best episodes by return whose windows are tried")
     parser.add_argument("--every", type=int, default=40, help="steps between window starts")
-    parser.add_argument("--seed", type=int, default=2000,
-                        help="first env seed of the choice (the report uses 1000-1009)")
-    parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-
-    try:
-        data = as_trajectory_dataset(f"minari:{args.dataset}")
-        model = OPPO.load(args.model)
-        returns = data.episode_returns()
-    except OPPOError as exc:  # unknown dataset, no rewards, missing or corrupt model: one line
-        raise SystemExit(f"context_search: {exc}") from None
+    data, model = load_saved_model(args, "context_search")
+    if data.rewards is None:
+        raise SystemExit("context_search: the dataset has no rewards to rank episodes by")
+    returns = data.episode_returns()
     K = model.config.context_len
     positions, starts = [], []
     for position in np.argsort(-returns)[:args.episodes]:
@@ -59,7 +46,6 @@ def main() -> None:
         raise SystemExit(f"context_search: no episode among the best {args.episodes} has "
                          f"{K} steps")
     windows = data.gather(np.array(positions), np.array(starts), np.full(len(positions), K))
-    assert data.rewards is not None  # episode_returns() checked
     cumulative = np.concatenate([[0.0], np.cumsum(data.rewards, dtype=np.float64)])
     first = data.offsets[positions] + np.array(starts)
     window_returns = cumulative[first + K] - cumulative[first]

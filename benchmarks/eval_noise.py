@@ -8,34 +8,19 @@ seeds no benchmark row uses, beside the 10-episode figure the harness recorded.
 
 from __future__ import annotations
 
-import argparse
-
 import numpy as np
-import torch
-from harness import context_returns  # benchmarks/harness.py
+from harness import context_returns, load_saved_model, saved_model_parser
 
-from oppo_sb import OPPO
 from oppo_sb.analysis import deployment_contexts
-from oppo_sb.errors import OPPOError
-from oppo_sb.minari_io import as_trajectory_dataset, normalized_score
+from oppo_sb.minari_io import normalized_score
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--dataset", required=True, help="a local Minari id or alias")
-    parser.add_argument("--model", required=True, help="a saved OPPO model file")
+    parser = saved_model_parser(__doc__.split("\n\n")[0], 2000,
+                                "first env seed (the harness evaluates on 1000-1009)")
     parser.add_argument("--episodes", type=int, default=50)
-    parser.add_argument("--seed", type=int, default=2000,
-                        help="first env seed (the harness evaluates on 1000-1009)")
-    parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-
-    try:
-        data = as_trajectory_dataset(f"minari:{args.dataset}")
-        model = OPPO.load(args.model)
-    except OPPOError as exc:  # unknown dataset, missing or corrupt model file: one line
-        raise SystemExit(f"eval_noise: {exc}") from None
+    data, model = load_saved_model(args, "eval_noise")
     contexts = {"z*": model.context, **deployment_contexts(model, data)}
     print(f"{args.dataset}, {args.model}: {args.episodes} episodes from env seed {args.seed}")
     refs = data.ref_scores  # raw returns where the dataset names no reference scores

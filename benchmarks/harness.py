@@ -428,6 +428,31 @@ def job_oppo(spec: RunSpec) -> list[dict[str, Any]]:
     return rows
 
 
+def saved_model_parser(description: str, seed: int, seed_help: str) -> argparse.ArgumentParser:
+    """The command line of a script that studies one saved model on its dataset
+    (``--dataset``, ``--model``, ``--seed``, ``--threads``; the script adds its own)."""
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--dataset", required=True, help="a local Minari id or alias")
+    parser.add_argument("--model", required=True, help="a saved OPPO model file")
+    parser.add_argument("--seed", type=int, default=seed, help=seed_help)
+    parser.add_argument("--threads", type=int, default=1)
+    return parser
+
+
+def load_saved_model(args: argparse.Namespace, tool: str) -> tuple[Any, Any]:
+    """(dataset, model) named by :func:`saved_model_parser`'s arguments, with torch on
+    ``--threads``; an unknown dataset or a missing or corrupt model file exits in one line."""
+    from oppo_sb import OPPO
+    from oppo_sb.errors import OPPOError
+    from oppo_sb.minari_io import as_trajectory_dataset
+
+    _threads(args.threads)
+    try:
+        return as_trajectory_dataset(f"minari:{args.dataset}"), OPPO.load(args.model)
+    except OPPOError as exc:
+        raise SystemExit(f"{tool}: {exc}") from None
+
+
 def context_returns(model: Any, env_id: str, contexts: dict[str, Any],
                     episodes: int = EVAL_EPISODES, seed: int = EVAL_SEED) -> dict[str, Any]:
     """Each named context's returns: the policy deployed with it for ``episodes`` episodes
