@@ -45,10 +45,9 @@ def main() -> None:
     if not positions:
         raise SystemExit(f"context_search: no episode among the best {args.episodes} has "
                          f"{K} steps")
-    windows = data.gather(np.array(positions), np.array(starts), np.full(len(positions), K))
-    cumulative = np.concatenate([[0.0], np.cumsum(data.rewards, dtype=np.float64)])
-    first = data.offsets[positions] + np.array(starts)
-    window_returns = cumulative[first + K] - cumulative[first]
+    index = np.array(positions), np.array(starts), np.full(len(positions), K)
+    windows = data.gather(*index)
+    window_returns = data.segment_returns(*index)
     contexts = {"z*": model.context,
                 **{f"{p}:{s}": z for p, s, z in zip(positions, starts, model.encode(windows),
                                                     strict=True)}}
@@ -56,8 +55,9 @@ def main() -> None:
     def scores(seed: int) -> dict[str, float]:
         out = {}  # normalised where the dataset names reference scores, else raw returns
         for name, r in context_returns(model, data.env_spec.id, contexts, 10, seed).items():
-            normalized = normalized_score(float(np.mean(r)), data.ref_scores)
-            out[name] = float(np.mean(r)) if normalized is None else normalized
+            mean = float(np.mean(r))
+            normalized = normalized_score(mean, data.ref_scores)
+            out[name] = mean if normalized is None else normalized
         return out
 
     choice, report = scores(args.seed), scores(EVAL_SEED)
