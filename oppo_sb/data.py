@@ -174,23 +174,16 @@ class TrajectoryDataset:
         z_low experiment embeds these)."""
         if self.rewards is None:
             raise OPPOError("finding the best and worst segments needs a dataset with rewards")
-        best: tuple[float, int, int] | None = None
-        worst: tuple[float, int, int] | None = None
-        cumulative = np.concatenate([[0.0], np.cumsum(self.rewards, dtype=np.float64)])
-        for pos in np.nonzero(self.lengths >= length)[0]:
-            lo = self.offsets[pos]
-            sums = cumulative[lo + length:self.offsets[pos + 1] + 1] - cumulative[lo:self.offsets[
-                pos + 1] - length + 1]
-            hi_k, lo_k = int(sums.argmax()), int(sums.argmin())
-            if best is None or sums[hi_k] > best[0]:
-                best = (float(sums[hi_k]), int(pos), hi_k)
-            if worst is None or sums[lo_k] < worst[0]:
-                worst = (float(sums[lo_k]), int(pos), lo_k)
-        if best is None or worst is None:
+        eligible = np.nonzero(self.lengths >= length)[0]
+        if eligible.size == 0:
             raise OPPOError(f"no episode has {length} steps; choose a shorter segment")
+        counts = self.lengths[eligible] - length + 1
+        positions = np.repeat(eligible, counts)
+        starts = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
+        sums = self.segment_returns(positions, starts, np.full_like(positions, length))
+        picks = (int(sums.argmax()), int(sums.argmin()))
         return tuple(  # type: ignore[return-value]
-            self.gather(np.array([p]), np.array([k]), np.array([length])) for _, p, k in
-            (best, worst))
+            self.gather(positions[[k]], starts[[k]], np.array([length])) for k in picks)
 
     def extreme_episodes(self) -> tuple[int, int]:
         """Positions of the highest- and lowest-return episodes (the paper's best and worst

@@ -45,6 +45,22 @@ def test_gather_reads_the_exact_segment():
     assert seg.timesteps[0, 1:].tolist() == [4, 5, 6, 7, 8]
 
 
+def test_extreme_segments_are_the_best_and_worst_full_windows():
+    obs, act = _episodes([3, 9, 12])
+    rewards = [np.random.default_rng(k).normal(size=len(o)).astype(np.float32)
+               for k, o in enumerate(obs)]
+    ds = TrajectoryDataset(obs, act, rewards=rewards)
+    sums = {(e, k): float(rewards[e][k:k + 4].sum())
+            for e in (1, 2) for k in range(len(obs[e]) - 3)}  # episode 0 is too short
+    best, worst = ds.extreme_segments(4)
+    for batch, pick in ((best, max), (worst, min)):
+        e, k = pick(sums, key=sums.get)
+        assert batch.mask.all() and np.allclose(batch.states[0], obs[e][k:k + 4])
+        assert batch.timesteps[0].tolist() == list(range(k, k + 4))
+    with pytest.raises(OPPOError, match="no episode has 13 steps"):
+        ds.extreme_segments(13)
+
+
 def test_nan_is_rejected_with_its_episode():
     obs, act = _episodes([4, 4])
     obs[1][2, 0] = np.nan
