@@ -877,12 +877,10 @@ def command_deploy(args: argparse.Namespace) -> None:
     """Add the deployment-variant rows (:func:`deployment_rows`) and the extreme-context
     rows (:func:`extreme_rows`) of finished OPPO runs that lack them, from each run's saved
     final model (runs from before the harness made them)."""
-    import torch
-
     from oppo_sb import OPPO
     from oppo_sb.minari_io import as_trajectory_dataset
 
-    torch.set_num_threads(args.threads)
+    _threads(args.threads)
     rows = load_results(args.results)
     data = functools.cache(lambda dataset: as_trajectory_dataset(f"minari:{dataset}"))
     # one model in memory at a time, read once for both passes below

@@ -104,12 +104,15 @@ class PreferenceSet:
         for bad, message in checks:
             if bad.any():
                 row = int(np.argmax(bad))
-                raise OPPOError(f"preference row {row}: {message} ({self._describe(row)})")
+                raise self._row_error(row, message)
         if self.metadata:
             _check_metadata(self.metadata)
 
-    def _describe(self, row: int) -> str:
-        return ", ".join(f"{c}={self.pairs[c][row]}" for c in COLUMNS)
+    def _row_error(self, row: int, message: str) -> OPPOError:
+        """The error for the first bad pair: its 0-based row (pairs.csv's first row after
+        the header is row 0) and its values."""
+        values = ", ".join(f"{c}={self.pairs[c][row]}" for c in COLUMNS)
+        return OPPOError(f"preference row {row} (0-based): {message} ({values})")
 
     def validate(self, dataset: TrajectoryDataset) -> None:
         """Check that every row points inside ``dataset`` and that the set was made for it."""
@@ -132,14 +135,14 @@ class PreferenceSet:
             positions, found = dataset.lookup(ids)
             if not found.all():
                 row = int(np.argmax(~found))
-                raise OPPOError(f"preference row {row}: episode_id_{side}={ids[row]} is not in "
-                                f"the dataset ({self._describe(row)})")
+                raise self._row_error(row, f"episode_id_{side}={ids[row]} is not in the "
+                                           "dataset")
             ep_len = dataset.lengths[positions]
             over = self.pairs[f"start_{side}"] + self.pairs["length"] > ep_len
             if over.any():
                 row = int(np.argmax(over))
-                raise OPPOError(f"preference row {row}: start_{side} + length exceeds the "
-                                f"episode's {ep_len[row]} steps ({self._describe(row)})")
+                raise self._row_error(row, f"start_{side} + length exceeds the episode's "
+                                           f"{ep_len[row]} steps")
 
     def split_mask(self) -> np.ndarray | None:
         """Rows marked held-out by the optional ``split`` column, or None without one."""

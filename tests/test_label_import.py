@@ -40,7 +40,7 @@ def test_uni_rlhf_style_npz(dataset, tmp_path):
 
 
 def test_segments_crossing_an_episode_end_are_named(dataset, tmp_path):
-    with pytest.raises(OPPOError, match="row 0: start_i \\+ length exceeds"):
+    with pytest.raises(OPPOError, match="row 0 \\(0-based\\): start_i \\+ length exceeds"):
         from_global_indices(dataset, np.array([38]), np.array([0]), np.array([1]), length=5)
 
 

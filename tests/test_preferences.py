@@ -81,18 +81,19 @@ def test_mistakes_and_ties(dataset):
 def test_validate_names_the_first_bad_row(prefs, dataset):
     bad = prefs.subset(np.arange(len(prefs)))
     bad.pairs["start_j"][7] = 10_000
-    with pytest.raises(OPPOError, match="row 7: start_j \\+ length exceeds"):
+    with pytest.raises(OPPOError, match="row 7 \\(0-based\\): start_j \\+ length exceeds"):
         bad.validate(dataset)
     bad = prefs.subset(np.arange(len(prefs)))
     bad.pairs["episode_id_i"][3] = 999
-    with pytest.raises(OPPOError, match="row 3: episode_id_i=999 is not in the dataset"):
+    with pytest.raises(OPPOError,
+                       match="row 3 \\(0-based\\): episode_id_i=999 is not in the dataset"):
         bad.validate(dataset)
 
 
 def test_labels_out_of_range_are_rejected(prefs):
     pairs = {k: v.copy() for k, v in prefs.pairs.items()}
     pairs["y"][5] = 1.5
-    with pytest.raises(OPPOError, match="row 5: y must be in"):
+    with pytest.raises(OPPOError, match="row 5 \\(0-based\\): y must be in"):
         PreferenceSet(pairs, prefs.metadata)
 
 
