@@ -291,7 +291,7 @@ class OPPO:
         self._custom_logger = True
 
     # ------------------------------------------------------------------------------ learning
-    def learn(self, dataset: Any, preferences: Any, total_steps: int | None = None,
+    def learn(self, dataset: Any = None, preferences: Any = None, total_steps: int | None = None,
               callback: Any = None, log_interval: int = 100, tb_log_name: str = "OPPO",
               reset_num_timesteps: bool = True, progress_bar: bool = False, *,
               total_timesteps: int | None = None) -> OPPO:
@@ -299,6 +299,12 @@ class OPPO:
         ``preferences`` (an ``oppo-prefs`` path or PreferenceSet) for ``total_steps``
         gradient steps (default 100,000, the paper's; ``total_timesteps``, SB3's name, is
         taken as the same). Callbacks see one ``on_step`` per gradient step."""
+        if dataset is None or preferences is None:
+            missing = " and ".join(n for n, v in (("dataset", dataset),
+                                                  ("preferences", preferences)) if v is None)
+            raise OPPOError(f"learn needs the {missing}: OPPO learns offline, e.g. "
+                            "model.learn(data, prefs, total_steps=...) with prefs from "
+                            "oppo_sb.scripted_preferences(data, ...) or an oppo-prefs path")
         if total_steps is not None and total_timesteps is not None \
                 and total_steps != total_timesteps:
             raise OPPOError(f"total_steps={total_steps!r} and total_timesteps="

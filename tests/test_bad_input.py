@@ -39,6 +39,15 @@ def test_unknown_dataset_alias(model, prefs):
         model.learn("minari:hopper-mediocre", prefs, total_steps=1)
 
 
+def test_sb3_style_learn_without_data_names_what_is_missing(model, dataset):
+    with pytest.raises(OPPOError, match="learn needs the dataset and preferences: OPPO "
+                       "learns offline"):
+        model.learn(total_timesteps=10)
+    with pytest.raises(OPPOError, match=r"learn needs the preferences: .*scripted_preferences"):
+        model.learn(dataset, total_steps=10)
+    assert model.num_timesteps == 0
+
+
 def test_inf_in_dataset():
     with pytest.raises(OPPOError, match="actions contain NaN or inf"):
         TrajectoryDataset([np.zeros((3, 2))], [np.array([[0.0, np.inf]] * 3)])
