@@ -48,6 +48,14 @@ def test_sb3_style_learn_without_data_names_what_is_missing(model, dataset):
     assert model.num_timesteps == 0
 
 
+def test_all_tie_preferences(model, dataset, prefs):
+    ties = prefs.subset(np.arange(len(prefs)))
+    ties.pairs["y"][:] = 0.5
+    with pytest.raises(OPPOError, match=r"every preference pair is a tie .*horizon=H"):
+        model.learn(dataset, ties, total_steps=1)
+    assert model.num_timesteps == 0
+
+
 def test_inf_in_dataset():
     with pytest.raises(OPPOError, match="actions contain NaN or inf"):
         TrajectoryDataset([np.zeros((3, 2))], [np.array([[0.0, np.inf]] * 3)])

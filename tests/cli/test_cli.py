@@ -140,6 +140,14 @@ def test_label_writes_a_valid_set(tmp_path, store):
                  "--segment-len", "4", "--mistake-rate", "0.5", "-o", tmp_path / "d.zip")
     assert out.exit_code == 0, out.output
     np.testing.assert_array_equal(PreferenceSet.load(tmp_path / "d.zip")["y"], prefs["y"])
+    # a set of ties only is written, with a hint, and train refuses it in one line
+    out = invoke("label", "minari:pointgoal-medium", "--queries", "30", "--segment-len", "4",
+                 "--tie-threshold", "1e9", "-o", tmp_path / "t.zip")
+    assert out.exit_code == 0 and "Every pair is a tie" in out.output, out.output
+    out = invoke("train", "--dataset", "minari:pointgoal-medium", "-p", tmp_path / "t.zip",
+                 "--steps", "1", "-o", tmp_path / "t-model.zip", *TINY)
+    assert out.exit_code == 2 and "every preference pair is a tie" in out.stderr, out.output
+    assert not (tmp_path / "t-model.zip").exists()
 
 
 def test_relabel_trains_a_reward_model_then_reuses_it(tmp_path, store):
