@@ -330,10 +330,20 @@ def _report_ordering(model: Any, data: Any, prefs: Any) -> None:
     except OPPOError as exc:
         console.print(f"z*'s ordering of the labels not reported: {exc}", highlight=False)
         return
-    console.print(f"z* orders {seen.accuracy:.1%} of the {seen.pairs} training pairs and "
-                  f"{unseen.accuracy:.1%} of the {unseen.pairs} held-out ones (preferred "
-                  "segment nearer z*); a wide gap means the labels were memorised.",
-                  highlight=False)
+    join = "; " if unseen.ties == unseen.pairs else " and "
+    console.print(f"Preferred segment nearer z*: {_ordered(seen, 'training pairs')}{join}"
+                  f"{_ordered(unseen, 'held-out ones')}; a wide gap means the labels were "
+                  "memorised.", highlight=False)
+
+
+def _ordered(order: Any, what: str) -> str:
+    """'72.7% of the 120 training pairs (30 ties left out)', or what to say when every pair
+    is a tie (nothing to order)."""
+    if order.ties == order.pairs:
+        return f"the {order.pairs} {what} are all ties, with nothing to order"
+    ties = f" ({order.ties} {'tie' if order.ties == 1 else 'ties'} left out)" \
+        if order.ties else ""
+    return f"{order.accuracy:.1%} of the {order.pairs - order.ties} {what}{ties}"
 
 
 # -------------------------------------------------------------------------------- evaluate
@@ -844,8 +854,8 @@ def inspect_model(
         from oppo_sb.preferences import PreferenceSet
 
         order = preference_ordering(model, data, PreferenceSet.load(preferences))
-        console.print(f"z* orders {order.accuracy:.1%} of the {order.pairs} pairs in "
-                      f"{preferences} (preferred segment nearer z*; ties left out); |z*| "
+        console.print(f"Preferred segment nearer z*: "
+                      f"{_ordered(order, f'pairs in {preferences}')}; |z*| "
                       f"{order.z_star_norm:.2f} against the segments' mean |z| "
                       f"{order.z_norm:.2f}.")
     if plot is not None:

@@ -115,6 +115,8 @@ class PreferenceOrdering:
     """Share of the decided pairs (y != 0.5) whose preferred segment's embedding is nearer
     to z* than the rejected one's (NaN when every pair ties)."""
     pairs: int
+    ties: int
+    """Pairs labelled y = 0.5, which no distance orders (left out of ``accuracy``)."""
     z_star_norm: float
     z_norm: float
     """Mean norm of the pairs' segment embeddings: z* far beyond it lies where the policy
@@ -135,7 +137,7 @@ def preference_ordering(model: Any, data: TrajectoryDataset, prefs: Any,
     if len(prefs) == 0:
         raise OPPOError("the preference set is empty: nothing to order")
     z_star = model.z_star.detach()
-    hits = decided = 0.0
+    hits = decided = 0.0  # decided: pairs that are not ties
     norms = []
     for rows in np.array_split(np.arange(len(prefs)), max(1, len(prefs) // chunk)):
         z_pos, z_neg, weight = model._embedded_pairs(data, prefs, rows)
@@ -145,7 +147,8 @@ def preference_ordering(model: Any, data: TrajectoryDataset, prefs: Any,
             decided += count
         norms.append(torch.cat([z_pos, z_neg]).norm(dim=-1).cpu().numpy())
     return PreferenceOrdering(hits / decided if decided else float("nan"), len(prefs),
-                              float(z_star.norm()), float(np.concatenate(norms).mean()))
+                              len(prefs) - int(decided), float(z_star.norm()),
+                              float(np.concatenate(norms).mean()))
 
 
 def plot_z_space(space: ZSpace, path: str | os.PathLike[str], title: str | None = None) -> None:

@@ -72,6 +72,7 @@ def test_z_star_orders_pairs_by_distance_and_flipped_labels_flip_it(trained, dat
     decided = y != 0.5
     expected = np.mean(np.where(y > 0.5, d_j < d_i, d_i < d_j)[decided])
     assert got.accuracy == pytest.approx(expected, abs=1e-6) and got.pairs == 120
+    assert got.ties == int((~decided).sum())
     assert got.z_star_norm == pytest.approx(np.linalg.norm(z_star), rel=1e-5)
     assert got.z_norm == pytest.approx(np.linalg.norm(np.vstack([z_i, z_j]), axis=1).mean(),
                                        rel=1e-4)

@@ -57,8 +57,8 @@ def test_end_to_end_build_label_train_evaluate(store):
                      "--log-dir", store / "logs", *TINY)
     assert trained.exit_code == 0, trained.output
     assert "policy under z*" in trained.output and "dataset best" in trained.output
-    assert re.search(r"z\* orders \d+\.\d% of the 45 training pairs and \d+\.\d% of the 5 "
-                     r"held-out ones", " ".join(trained.output.split()))
+    assert re.search(r"Preferred segment nearer z\*: \d+\.\d% of the 45 training pairs and "
+                     r"\d+\.\d% of the 5 held-out ones", " ".join(trained.output.split()))
     assert (store / "logs" / "progress.csv").exists()
     model = OPPO.load(store / "m.zip")
     assert model.num_timesteps == 20 and model.env_id == "oppo_sb/PointGoal-v0"
@@ -75,7 +75,8 @@ def test_end_to_end_build_label_train_evaluate(store):
     assert "observations: 2 numbers; actions: 2 numbers" in inspected.output
     ordered = invoke("inspect", store / "m.zip", "--segments", "50", "-p", store / "prefs")
     assert ordered.exit_code == 0, ordered.output
-    assert re.search(r"z\* orders \d+\.\d% of the 50 pairs in ", " ".join(ordered.output.split()))
+    assert re.search(r"Preferred segment nearer z\*: \d+\.\d% of the 50 pairs in ",
+                     " ".join(ordered.output.split()))
     resumed = invoke("train", "--dataset", "minari:pointgoal-medium", "-p", store / "prefs",
                      "--steps", "30", "-o", store / "m2.zip", "--resume", store / "m.zip",
                      "--eval-episodes", "1")
@@ -148,6 +149,21 @@ def test_label_writes_a_valid_set(tmp_path, store):
                  "--steps", "1", "-o", tmp_path / "t-model.zip", *TINY)
     assert out.exit_code == 2 and "every preference pair is a tie" in out.stderr, out.output
     assert not (tmp_path / "t-model.zip").exists()
+
+
+def test_ordering_reports_count_only_pairs_that_are_not_ties():
+    from oppo_sb.analysis import PreferenceOrdering
+    from oppo_sb.cli.main import _ordered
+
+    some = PreferenceOrdering(0.75, 100, 20, 1.0, 1.0)
+    assert _ordered(some, "training pairs") == "75.0% of the 80 training pairs (20 ties left out)"
+    assert _ordered(PreferenceOrdering(0.5, 10, 0, 1.0, 1.0), "held-out ones") == \
+        "50.0% of the 10 held-out ones"
+    assert _ordered(PreferenceOrdering(0.5, 10, 1, 1.0, 1.0), "pairs") == \
+        "50.0% of the 9 pairs (1 tie left out)"
+    ties = PreferenceOrdering(float("nan"), 30, 30, 1.0, 1.0)
+    assert _ordered(ties, "held-out ones") == "the 30 held-out ones are all ties, with nothing " \
+        "to order"
 
 
 def test_relabel_trains_a_reward_model_then_reuses_it(tmp_path, store):
