@@ -141,6 +141,11 @@ def load_minari(spec: str) -> Any:
             raise OPPOError(f"local dataset {dataset_id!r} in {root} cannot be read "
                             f"({type(exc).__name__}); its files are damaged: delete that folder "
                             "and rebuild or re-download it") from None
+    built_here = _built_here_alias(dataset_id)
+    if built_here is not None:  # this namespace exists only where oppo-sb builds it
+        raise OPPOError(f"dataset {dataset_id!r} is not in the local Minari store ({root}); "
+                        f"it is built here, not downloaded: 'oppo-sb datasets build "
+                        f"{built_here}', or set MINARI_DATASETS_PATH to the store that has it")
     try:
         reason = _unreachable_remote()
         if reason is None:
@@ -152,6 +157,16 @@ def load_minari(spec: str) -> Any:
         f"dataset {dataset_id!r} is not in the local Minari store ({root}) and could not "
         f"be downloaded ({reason}); build it locally with 'oppo-sb datasets build', "
         "check the id with 'oppo-sb datasets list', or set MINARI_DATASETS_PATH")
+
+
+def _built_here_alias(dataset_id: str) -> str | None:
+    """The alias ``oppo-sb datasets build`` takes for a locally built id
+    (``oppo-sb/hopper/medium-v0`` -> ``hopper-medium``), or None for any other id."""
+    parts = dataset_id.split("/")
+    if len(parts) != 3 or parts[0] != LOCAL_NAMESPACE:
+        return None
+    alias = f"{parts[1]}-{parts[2].rsplit('-v', 1)[0]}"
+    return alias if parse_alias(alias) is not None else None
 
 
 def _unreachable_remote(timeout: float = 5.0) -> str | None:

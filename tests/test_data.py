@@ -97,7 +97,7 @@ def test_missing_dataset_offline_names_the_local_build(minari_store, monkeypatch
 
     monkeypatch.setattr(minari, "load_dataset", no_network)
     with pytest.raises(OPPOError, match=r"no network: .*oppo-sb datasets build"):
-        load_minari("minari:hopper-medium")
+        load_minari("minari:mujoco/hopper/medium-v0")
 
 
 def test_no_network_is_found_before_the_clients_retries(minari_store, monkeypatch):
@@ -148,6 +148,16 @@ def test_no_network_is_found_before_the_clients_retries(minari_store, monkeypatc
 
 class ConnectError(Exception):
     """Named as httpx names its connection failure (not an OSError)."""
+
+
+def test_a_missing_dataset_of_the_local_namespace_names_its_build_command(minari_store,
+                                                                          monkeypatch):
+    import minari
+
+    monkeypatch.setattr(minari, "load_dataset", lambda *a, **k: pytest.fail("no download"))
+    with pytest.raises(OPPOError, match=r"'oppo-sb/hopper/medium-replay-v0' is not in the local "
+                       r"Minari store .*'oppo-sb datasets build hopper-medium-replay'"):
+        load_minari("minari:hopper-medium-replay")
 
 
 @pytest.mark.parametrize("failure, reason", [
