@@ -214,6 +214,9 @@ def train(
                                 "--preferences are given."),
     segment_len: int = typer.Option(None, help="Scripted segment length (default: "
                                     "context_len)."),
+    horizon: int = typer.Option(None, help="Scripted teacher: score a segment by the return "
+                                "of this many steps from its start, as 'label --horizon' "
+                                "(default: the segment length)."),
     steps: int = typer.Option(None, help="Gradient steps (default: 100000; 1000 for the "
                               "embedded task; 0 saves the untrained model). With --resume: "
                               "train until this total."),
@@ -262,7 +265,8 @@ def train(
                   ("--eval-freq", eval_freq, 0), ("--queries", queries, 1),
                   ("--checkpoint-freq", checkpoint_freq, 0), ("--seed", seed, 0),
                   ("--checkpoint-every", checkpoint_every, 0),
-                  ("--segment-len", 1 if segment_len is None else segment_len, 1))
+                  ("--segment-len", 1 if segment_len is None else segment_len, 1),
+                  ("--horizon", 1 if horizon is None else horizon, 1))
     if eval_freq > 0 and eval_episodes == 0:
         raise OPPOError("--eval-freq needs --eval-episodes >= 1")
     check_output(with_zip_suffix(output), "-o")
@@ -275,10 +279,12 @@ def train(
         prefs = PreferenceSet.load(preferences)
     else:
         length = cfg.context_len if segment_len is None else segment_len
+        scored = "their true return" if horizon is None or horizon == length \
+            else f"the true return of the {horizon} steps from each start"
         console.print(f"[bold yellow]SCRIPTED PREFERENCES[/]: no --preferences given, so a "
                       f"scripted teacher labels {queries} pairs of {length}-step segments by "
-                      "their true return.")
-        prefs = scripted_preferences(data, queries, length, seed=seed)
+                      f"{scored}.")
+        prefs = scripted_preferences(data, queries, length, seed=seed, horizon=horizon)
     if resume is not None and (config is not None
                                or any(v is not None for v in config_fields.values())):
         raise OPPOError("--resume continues with the model file's own config; drop "

@@ -149,6 +149,12 @@ def test_label_writes_a_valid_set(tmp_path, store):
                  "--steps", "1", "-o", tmp_path / "t-model.zip", *TINY)
     assert out.exit_code == 2 and "every preference pair is a tie" in out.stderr, out.output
     assert not (tmp_path / "t-model.zip").exists()
+    # train's own scripted teacher takes the horizon too
+    out = invoke("train", "--dataset", "minari:pointgoal-medium", "--queries", "20",
+                 "--segment-len", "4", "--horizon", "30", "--steps", "0", "--eval-episodes",
+                 "0", "-o", tmp_path / "h-model.zip", *TINY)
+    assert out.exit_code == 0, out.output
+    assert "the true return of the 30 steps from each start" in " ".join(out.output.split())
 
 
 def test_ordering_reports_count_only_pairs_that_are_not_ties():
