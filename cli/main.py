@@ -42,8 +42,19 @@ EMBEDDED_CONFIG = {"context_len": 10, "n_layer": 1, "embed_dim": 32, "learning_r
 """The main job without --dataset: PointGoal (oppo_sb.envs.toy), small enough for a minute."""
 
 
+def _print_version(value: bool) -> None:
+    if value:
+        from oppo_sb import __version__
+
+        console.print(f"oppo-sb {__version__}", highlight=False)
+        raise typer.Exit()
+
+
 @app.callback()
-def _main(debug: bool = typer.Option(False, "--debug", help="Show Python tracebacks.")) -> None:
+def _main(debug: bool = typer.Option(False, "--debug", help="Show Python tracebacks."),
+          version: bool = typer.Option(False, "--version", callback=_print_version,
+                                       is_eager=True, help="Print the version and exit.")
+          ) -> None:
     _state["debug"] = debug
 
 

@@ -22,6 +22,13 @@ def invoke(*args):
     return runner.invoke(app, [str(a) for a in args])
 
 
+def test_version():
+    from oppo_sb import __version__
+
+    out = invoke("--version")
+    assert out.exit_code == 0 and out.output.strip() == f"oppo-sb {__version__}"
+
+
 def test_help_lists_every_command_and_config_field():
     out = invoke("--help").output
     for command in ("train", "evaluate", "label", "inspect", "datasets", "relabel"):
