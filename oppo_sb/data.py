@@ -37,6 +37,9 @@ class TrajectoryDataset:
     :param dataset_id: the Minari id the data came from, if any
     :param observation_space: defaults to an unbounded Box of the observation size
     :param action_space: defaults to a Box spanning the observed actions
+    :param whole: (episodes, steps) of the whole dataset these episodes were taken from (a
+        Minari ``filter_episodes`` or ``split_dataset`` part), which preference sets record;
+        default: these episodes are the whole dataset
     """
 
     def __init__(self, observations: Sequence[np.ndarray], actions: Sequence[np.ndarray],
@@ -44,7 +47,8 @@ class TrajectoryDataset:
                  episode_ids: Sequence[int] | None = None, dataset_id: str | None = None,
                  observation_space: gym.spaces.Space[Any] | None = None,
                  action_space: gym.spaces.Space[Any] | None = None,
-                 env_spec: Any = None, ref_scores: tuple[float, float] | None = None) -> None:
+                 env_spec: Any = None, ref_scores: tuple[float, float] | None = None,
+                 whole: tuple[int, int] | None = None) -> None:
         if len(observations) == 0:
             raise OPPOError("the dataset has no episodes; give at least one episode")
         if len(observations) != len(actions):
@@ -103,6 +107,15 @@ class TrajectoryDataset:
             self.actions.min(0), self.actions.max(0), (act_dim,), np.float32)
         self._id_order = np.argsort(self.episode_ids)
         self._sorted_ids = self.episode_ids[self._id_order]
+        own = (self.num_episodes, self.num_steps)
+        self.whole = own if whole is None else (int(whole[0]), int(whole[1]))
+        """(episodes, steps) of the whole dataset: these episodes' own unless they are part
+        of a larger one (:attr:`is_part`)."""
+
+    @property
+    def is_part(self) -> bool:
+        """Whether these episodes are part of a larger dataset (a Minari filter or split)."""
+        return self.whole != (self.num_episodes, self.num_steps)
 
     @classmethod
     def from_minari(cls, dataset: Any) -> TrajectoryDataset:

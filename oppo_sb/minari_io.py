@@ -271,9 +271,11 @@ def read_minari(dataset: Any) -> TrajectoryDataset:
         raise OPPOError(f"dataset {dataset.id!r} cannot be read ({type(exc).__name__}: "
                         f"{str(exc).splitlines()[0][:80]}); its files are damaged: delete "
                         "and rebuild or re-download it") from None
+    storage = dataset.storage  # a filtered or split dataset keeps its whole one's storage
     return TrajectoryDataset(observations, actions, rewards, ids, dataset_id=dataset.id,
                observation_space=obs_space, action_space=act_space,
-               env_spec=minari_env_spec(dataset), ref_scores=minari_ref_scores(dataset))
+               env_spec=minari_env_spec(dataset), ref_scores=minari_ref_scores(dataset),
+               whole=(storage.total_episodes, storage.total_steps))
 
 
 # ------------------------------------------------------------------------------- writing

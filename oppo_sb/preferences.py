@@ -124,8 +124,8 @@ class PreferenceSet:
         if expected and dataset.dataset_id and expected != dataset.dataset_id:
             raise OPPOError(f"the preference set was made for dataset {expected!r}, not "
                             f"{dataset.dataset_id!r}; pass the matching dataset or relabel")
-        for key, actual in (("dataset_total_episodes", dataset.num_episodes),
-                            ("dataset_total_steps", dataset.num_steps)):
+        for key, actual in zip(("dataset_total_episodes", "dataset_total_steps"),
+                               dataset.whole, strict=True):
             if key in meta and int(meta[key]) != actual:
                 raise OPPOError(f"the preference set expects {key.removeprefix('dataset_')} = "
                                 f"{meta[key]} but the dataset has {actual}; it was made for "
@@ -135,8 +135,11 @@ class PreferenceSet:
             positions, found = dataset.lookup(ids)
             if not found.all():
                 row = int(np.argmax(~found))
+                part = (f"; the dataset is part of one ({dataset.num_episodes} of "
+                        f"{dataset.whole[0]} episodes): keep the pairs inside it with "
+                        "prefs.within(dataset)") if dataset.is_part else ""
                 raise self._row_error(row, f"episode_id_{side}={ids[row]} is not in the "
-                                           "dataset")
+                                           f"dataset{part}")
             ep_len = dataset.lengths[positions]
             over = self.pairs[f"start_{side}"] + self.pairs["length"] > ep_len
             if over.any():
@@ -181,6 +184,14 @@ class PreferenceSet:
 
     def subset(self, rows: np.ndarray) -> PreferenceSet:
         return PreferenceSet({k: v[rows] for k, v in self.pairs.items()}, dict(self.metadata))
+
+    def within(self, dataset: TrajectoryDataset) -> PreferenceSet:
+        """The pairs whose two episodes are both in ``dataset``: the labels of one part of a
+        Minari dataset (``split_dataset``, ``filter_episodes``) made on the whole of it."""
+        inside = np.ones(len(self), bool)
+        for side in ("i", "j"):
+            inside &= dataset.lookup(self.pairs[f"episode_id_{side}"])[1]
+        return self.subset(inside)
 
     # ------------------------------------------------------------------------------- I/O
     def save(self, path: str | os.PathLike[str]) -> Path:
@@ -276,8 +287,8 @@ def _read_set_files(source: Path) -> dict[str, bytes]:
 def dataset_metadata(dataset: TrajectoryDataset, source: str,
                      teacher: dict[str, Any]) -> dict[str, Any]:
     return {"format": FORMAT_NAME, "version": FORMAT_VERSION,
-            "dataset_id": dataset.dataset_id, "dataset_total_episodes": dataset.num_episodes,
-            "dataset_total_steps": dataset.num_steps, "source": source, "teacher": teacher}
+            "dataset_id": dataset.dataset_id, "dataset_total_episodes": dataset.whole[0],
+            "dataset_total_steps": dataset.whole[1], "source": source, "teacher": teacher}
 
 
 def _check_metadata(meta: dict[str, Any]) -> None:

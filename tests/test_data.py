@@ -89,6 +89,38 @@ def test_minari_observations_are_aligned_to_actions(minari_store):
     assert ds.env_spec.id == "oppo_sb/PointGoal-v0"
 
 
+def test_labels_of_a_whole_minari_dataset_serve_its_filtered_and_split_parts(minari_store):
+    import minari
+
+    from oppo_sb import scripted_preferences
+
+    ep = behaviour_episodes(12, seed=4)
+    write_minari("oppo-sb/pointgoal/parts-v0", ep["observations"], ep["actions"], ep["rewards"],
+                 env="oppo_sb/PointGoal-v0")
+    whole_minari = minari.load_dataset("oppo-sb/pointgoal/parts-v0")
+    whole = as_trajectory_dataset(whole_minari)
+    assert not whole.is_part and whole.whole == (12, whole.num_steps)
+    prefs = scripted_preferences(whole, num_queries=200, segment_len=5, seed=0)
+    first, _ = minari.split_dataset(whole_minari, sizes=[8, 4], seed=0)
+    kept = whole_minari.filter_episodes(lambda e: e.id != 3)
+    for part_minari in (first, kept):
+        part = as_trajectory_dataset(part_minari)
+        assert part.is_part and part.whole == whole.whole
+        # the counts are the whole dataset's, so only the missing episodes are named
+        with pytest.raises(OPPOError, match=r"is not in the dataset; the dataset is part of "
+                           r"one \(\d+ of 12 episodes\): keep the pairs inside it with "
+                           r"prefs.within\(dataset\)"):
+            prefs.validate(part)
+        inside = prefs.within(part)
+        inside.validate(part)
+        present = set(part.episode_ids.tolist())
+        expected = [i in present and j in present
+                    for i, j in zip(prefs["episode_id_i"], prefs["episode_id_j"], strict=True)]
+        assert 0 < len(inside) == sum(expected) < len(prefs)
+        # labels made on a part record the whole dataset, so they serve it too
+        scripted_preferences(part, num_queries=20, segment_len=5, seed=1).validate(whole)
+
+
 def test_missing_dataset_offline_names_the_local_build(minari_store, monkeypatch):
     import minari
 

@@ -94,7 +94,7 @@ class AnswerStore:
             return
         existing = PreferenceSet.load(folder)
         meta = existing.metadata
-        mine = (self.dataset.dataset_id, self.dataset.num_episodes, self.dataset.num_steps)
+        mine = (self.dataset.dataset_id, *self.dataset.whole)
         theirs = (meta.get("dataset_id"), meta.get("dataset_total_episodes"),
                   meta.get("dataset_total_steps"))
         if theirs != mine:
