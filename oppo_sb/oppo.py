@@ -47,6 +47,7 @@ from oppo_sb.nets import ContextPolicy, HindsightEncoder, acting_forward
 from oppo_sb.preferences import PreferenceSet, as_preference_set
 from oppo_sb.save_util import (
     Field,
+    ModelTarget,
     apply_fields,
     dump_fields,
     read_declared,
@@ -745,8 +746,9 @@ class OPPO:
                             "install a C++ compiler (g++) or use compile=False") from None
 
     # ---------------------------------------------------------------------------- model files
-    def save(self, path: str | Path) -> Path:
-        """Write the model to a zip (``.zip`` added when the path has no suffix)."""
+    def save(self, path: ModelTarget) -> Path | None:
+        """Write the model to a zip (``.zip`` added when the path has no suffix; returns the
+        path), or into an open binary file object such as ``io.BytesIO`` (returns None)."""
         data = {"oppo_sb_version": __version__, "system_info": system_info(self.device),
                 **dump_fields(self, FILE_FIELDS)}
         weights = {**{f"encoder.{k}": v for k, v in self.encoder.state_dict().items()},
@@ -758,10 +760,11 @@ class OPPO:
         return write_model(path, data, weights, optimizer)
 
     @classmethod
-    def load(cls, path: str | Path, env: Any = None, device: str = "auto",
+    def load(cls, path: ModelTarget, env: Any = None, device: str = "auto",
              custom_objects: dict[str, Any] | None = None, print_system_info: bool = False,
              force_reset: bool = True, *, precision: str = "auto", **kwargs: Any) -> OPPO:
-        """Read a model written by :meth:`save` (no pickle is involved). ``device`` and
+        """Read a model written by :meth:`save`, from a path or an open binary file object
+        (no pickle is involved). ``device`` and
         ``precision`` are chosen for this machine, whatever the model was trained with;
         ``kwargs`` replace config fields (as SB3's ``load`` changes hyperparameters).
 
@@ -818,7 +821,7 @@ class OPPO:
                 "optimizer": self.optimizer.state_dict(),
                 "z_star.optimizer": self.z_optimizer.state_dict()}
 
-    def set_parameters(self, load_path_or_dict: str | Path | dict[str, Any],
+    def set_parameters(self, load_path_or_dict: ModelTarget | dict[str, Any],
                        exact_match: bool = True) -> None:
         """Load what :meth:`get_parameters` returned, or those objects from a model file
         (its config, counters and spaces stay this model's), as SB3's ``set_parameters``.

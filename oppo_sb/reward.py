@@ -31,7 +31,14 @@ from oppo_sb.minari_io import (
     write_minari,
 )
 from oppo_sb.preferences import PreferenceSet, as_preference_set
-from oppo_sb.save_util import Field, apply_fields, dump_fields, read_declared, write_model
+from oppo_sb.save_util import (
+    Field,
+    ModelTarget,
+    apply_fields,
+    dump_fields,
+    read_declared,
+    write_model,
+)
 
 SCALINGS = ("minmax", "standard", "none")
 FILE_FIELDS = (
@@ -232,13 +239,14 @@ class RewardModel:
                         "still normalised with the true reference returns.", **refs)
 
     # ------------------------------------------------------------------------ model files
-    def save(self, path: str | Path) -> Path:
-        """Write a zip like :meth:`OPPO.save` (JSON + safetensors, no pickle)."""
+    def save(self, path: ModelTarget) -> Path | None:
+        """Write a zip like :meth:`OPPO.save` (JSON + safetensors, no pickle), to a path or
+        into an open binary file object."""
         data = {"oppo_sb_version": __version__, **dump_fields(self, FILE_FIELDS)}
         return write_model(path, data, dict(self.net.state_dict()), {}, kind="reward_model")
 
     @classmethod
-    def load(cls, path: str | Path, device: str = "auto") -> RewardModel:
+    def load(cls, path: ModelTarget, device: str = "auto") -> RewardModel:
         values, weights, _, source = read_declared(path, FILE_FIELDS, kind="reward_model")
         model = cls(values["observation_dim"], values["action_dim"], values["hidden"],
                     values["seed"], device)

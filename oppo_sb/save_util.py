@@ -4,7 +4,9 @@ declares its ``data`` entries once (a tuple of :class:`Field`), read and written
 Entries: ``data`` (JSON: format version, config, spaces, normalisation, counters),
 ``weights.safetensors`` (networks and z*), ``optimizer.safetensors`` (AdamW moments and RNG
 state, so a run can continue). Files are written to a temporary name and renamed, so a
-crash never leaves a half-written model.
+crash never leaves a half-written model. As in SB3, a model can also go to and come from an
+open binary file object (``io.BytesIO``, a file opened with ``"wb"`` / ``"rb"``): the zip is
+then written into it in one call, and read from it as it stands.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import IO, Any, BinaryIO
 
 import gymnasium as gym
 import numpy as np
@@ -35,21 +37,34 @@ MODEL_KINDS = {"oppo": "OPPO.load", "reward_model": "RewardModel.load"}
 """What a file holds (the ``kind`` field of ``data``) -> the call that reads it."""
 
 
+ModelTarget = str | os.PathLike[str] | IO[bytes]
+"""Where a model file goes or comes from: a path, or an open binary file object."""
+
+
 def model_path(path: str | os.PathLike[str]) -> Path:
     """SB3's convention: a path without a suffix gets ``.zip``."""
     target = Path(path)
     return target if target.suffix else target.with_suffix(".zip")
 
 
-def write_model(path: str | os.PathLike[str], data: dict[str, Any],
+def is_file_object(target: Any) -> bool:
+    return hasattr(target, "read") or hasattr(target, "write")
+
+
+def write_model(path: ModelTarget, data: dict[str, Any],
                 weights: dict[str, torch.Tensor], optimizer: dict[str, torch.Tensor],
-                kind: str = "oppo") -> Path:
-    target = model_path(path)
+                kind: str = "oppo") -> Path | None:
+    """The model file at ``path`` (returned), or written into an open file object (None)."""
     header = {"format_version": FORMAT_VERSION, "kind": kind, **data}
     payload = {"data": json.dumps(header, indent=2).encode(),
                "weights.safetensors": save_tensors(_contiguous(weights)),
                "optimizer.safetensors": save_tensors(_contiguous(optimizer))}
-    return atomic_zip(target, payload)
+    if is_file_object(path):
+        assert not isinstance(path, str | os.PathLike)
+        _write_zip(path, payload)
+        return None
+    assert isinstance(path, str | os.PathLike)
+    return atomic_zip(model_path(path), payload)
 
 
 # ----------------------------------------------------------------- writing and reading files
@@ -102,15 +117,16 @@ def _umask() -> int:
     return mask
 
 
+def _write_zip(fh: IO[bytes], entries: dict[str, bytes]) -> None:
+    """A zip of ``entries`` (name -> bytes) written into ``fh``."""
+    with zipfile.ZipFile(fh, "w", zipfile.ZIP_DEFLATED) as zf:
+        for name, blob in entries.items():
+            zf.writestr(name, blob)
+
+
 def atomic_zip(target: Path, entries: dict[str, bytes]) -> Path:
     """A zip of ``entries`` (name -> bytes) written with :func:`atomic_write`."""
-
-    def write(fh: BinaryIO) -> None:
-        with zipfile.ZipFile(fh, "w", zipfile.ZIP_DEFLATED) as zf:
-            for name, blob in entries.items():
-                zf.writestr(name, blob)
-
-    return atomic_write(target, write)
+    return atomic_write(target, lambda fh: _write_zip(fh, entries))
 
 
 def atomic_folder(target: Path, files: dict[str, bytes]) -> Path:
@@ -165,15 +181,25 @@ def read_json(blob: bytes, what: str) -> Any:
         raise OPPOError(f"{what} is not valid JSON ({reason}); the file is damaged") from None
 
 
-def read_model(path: str | os.PathLike[str], kind: str = "oppo"
-               ) -> tuple[dict[str, Any], dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+def model_source(path: ModelTarget) -> Path | str:
+    """What messages call a model file: its path (``.zip`` added where only that exists), or
+    a file object's name."""
+    if is_file_object(path):
+        name = getattr(path, "name", None)
+        return f"the model file object{f' {name}' if isinstance(name, str) else ''}"
+    assert isinstance(path, str | os.PathLike)
     source = Path(path)
-    if not source.exists() and model_path(source).exists():
-        source = model_path(source)
-    if not source.is_file():
+    return model_path(source) if not source.exists() and model_path(source).exists() \
+        else source
+
+
+def read_model(path: ModelTarget, kind: str = "oppo"
+               ) -> tuple[dict[str, Any], dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    source = model_source(path)
+    if isinstance(source, Path) and not source.is_file():
         raise OPPOError(f"model file {source} does not exist")
     try:
-        with zipfile.ZipFile(source) as zf:
+        with zipfile.ZipFile(source if isinstance(source, Path) else path) as zf:
             names = set(zf.namelist())
             missing = [e for e in ENTRIES if e not in names]
             if missing:
@@ -356,17 +382,17 @@ def read_fields(data: dict[str, Any], declared: tuple[Field, ...], source: Path 
     return values
 
 
-def read_declared(path: str | os.PathLike[str], declared: tuple[Field, ...],
+def read_declared(path: ModelTarget, declared: tuple[Field, ...],
                   kind: str = "oppo", on_data: Callable[[dict[str, Any]], None] | None = None
                   ) -> tuple[dict[str, Any], dict[str, torch.Tensor],
-                             dict[str, torch.Tensor], Path]:
+                             dict[str, torch.Tensor], Path | str]:
     """A model file read and checked against a class's declaration: (its fields' values,
     finite weights, optimizer tensors, the file's path). ``on_data`` sees the file's data
     entry as read, before any field is checked."""
     data, weights, optimizer = read_model(path, kind)
     if on_data is not None:
         on_data(data)
-    source = model_path(path)
+    source = model_source(path)
     check_finite(weights, source)
     return read_fields(data, declared, source), weights, optimizer, source
 

@@ -30,6 +30,31 @@ def test_round_trip_gives_bit_identical_predictions(trained, tmp_path):
     assert np.array_equal(loaded.state_mean, trained.state_mean)
 
 
+def test_round_trip_through_file_objects(trained, tmp_path, dataset):
+    import io
+
+    from oppo_sb.reward import RewardModel
+
+    buffer = io.BytesIO()
+    assert trained.save(buffer) is None
+    assert buffer.getvalue() == trained.save(tmp_path / "m.zip").read_bytes()
+    buffer.seek(0)
+    assert np.array_equal(_rollout(trained), _rollout(OPPO.load(buffer)))
+    with open(tmp_path / "m.zip", "rb") as fh:
+        assert np.array_equal(_rollout(trained), _rollout(OPPO.load(fh)))
+    with pytest.raises(OPPOError, match=r"the model file object .*bad.zip is corrupt"):
+        (tmp_path / "bad.zip").write_bytes(b"PK\x03\x04 nonsense")
+        with open(tmp_path / "bad.zip", "rb") as fh:
+            OPPO.load(fh)
+    with pytest.raises(OPPOError, match="the model file object is corrupt or truncated"):
+        OPPO.load(io.BytesIO(buffer.getvalue()[:100]))
+    reward = RewardModel(dataset.obs_dim, dataset.act_dim, hidden=(8,), seed=0, device="cpu")
+    saved = io.BytesIO()
+    reward.save(saved)
+    saved.seek(0)
+    assert RewardModel.load(saved).hidden == reward.hidden
+
+
 def test_file_layout_is_json_and_safetensors(trained, tmp_path):
     path = trained.save(tmp_path / "m.zip")
     with zipfile.ZipFile(path) as zf:
