@@ -764,9 +764,9 @@ class OPPO:
              custom_objects: dict[str, Any] | None = None, print_system_info: bool = False,
              force_reset: bool = True, *, precision: str = "auto", **kwargs: Any) -> OPPO:
         """Read a model written by :meth:`save`, from a path or an open binary file object
-        (no pickle is involved). ``device`` and
-        ``precision`` are chosen for this machine, whatever the model was trained with;
-        ``kwargs`` replace config fields (as SB3's ``load`` changes hyperparameters).
+        (no pickle is involved). ``device`` and ``precision`` are chosen for this machine,
+        whatever the model was trained with; ``kwargs`` replace config fields (as SB3's
+        ``load`` changes hyperparameters).
 
         SB3's other keywords mean what they mean there: ``custom_objects`` maps fields of the
         file's ``data`` (``observation_space``, ``action_space``, ``config``, ...) to values
