@@ -12,7 +12,7 @@ from __future__ import annotations
 import re
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -31,14 +31,10 @@ from oppo_sb.minari_io import (
     write_minari,
 )
 from oppo_sb.preferences import PreferenceSet, as_preference_set
-from oppo_sb.save_util import (
-    Field,
-    ModelTarget,
-    apply_fields,
-    dump_fields,
-    read_declared,
-    write_model,
-)
+from oppo_sb.save_util import Field, apply_fields, dump_fields, read_declared, write_model
+
+if TYPE_CHECKING:
+    from oppo_sb.save_util import ModelTarget
 
 SCALINGS = ("minmax", "standard", "none")
 FILE_FIELDS = (
