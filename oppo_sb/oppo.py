@@ -364,12 +364,7 @@ class OPPO:
     def _check_data(self, data: TrajectoryDataset, prefs: PreferenceSet) -> None:
         self._check_dataset(data)
         prefs.validate(data)
-        if (prefs["y"] == 0.5).all():
-            raise OPPOError("every preference pair is a tie (y = 0.5), so z* has nothing to "
-                            "move towards; label pairs whose segments differ (a constant "
-                            "reward per step ties every scripted pair: score survival with "
-                            "scripted_preferences(..., horizon=H) or 'oppo-sb label' / "
-                            "'oppo-sb train' --horizon H, H above the segment length)")
+        prefs.require_preferences()
         longest_segment = int(prefs["length"].max())
         if longest_segment > self.config.max_segment_len:
             raise OPPOError(f"preference segments of {longest_segment} steps exceed "

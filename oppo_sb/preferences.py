@@ -147,6 +147,15 @@ class PreferenceSet:
                 raise self._row_error(row, f"start_{side} + length exceeds the episode's "
                                            f"{ep_len[row]} steps")
 
+    def require_preferences(self) -> None:
+        """Refuse a set of ties only (y = 0.5 everywhere): nothing in it prefers anything."""
+        if (self.pairs["y"] == 0.5).all():
+            raise OPPOError("every preference pair is a tie (y = 0.5), so there is no "
+                            "preference to learn; label pairs whose segments differ (a "
+                            "constant reward per step ties every scripted pair: score survival "
+                            "with scripted_preferences(..., horizon=H) or 'oppo-sb label' / "
+                            "'oppo-sb train' --horizon H, H above the segment length)")
+
     def split_mask(self) -> np.ndarray | None:
         """Rows marked held-out by the optional ``split`` column, or None without one."""
         if "split" not in self.pairs:

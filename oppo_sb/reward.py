@@ -121,6 +121,7 @@ class RewardModel:
         prefs = as_preference_set(preferences)
         self._check_shapes(data)
         prefs.validate(data)
+        prefs.require_preferences()
         train, val = prefs.train_val_split(val_fraction, self.seed)
         self.state_mean, self.state_std = data.state_stats()
         self.dataset_id = data.dataset_id

@@ -54,6 +54,11 @@ def test_all_tie_preferences(model, dataset, prefs):
     with pytest.raises(OPPOError, match=r"every preference pair is a tie .*horizon=H"):
         model.learn(dataset, ties, total_steps=1)
     assert model.num_timesteps == 0
+    from oppo_sb.reward import RewardModel
+
+    reward = RewardModel.for_dataset(dataset, hidden=(8,), seed=0, device="cpu")
+    with pytest.raises(OPPOError, match="every preference pair is a tie"):
+        reward.fit(dataset, ties, steps=1)
 
 
 def test_inf_in_dataset():
