@@ -447,7 +447,7 @@ def label(
     y = prefs["y"]
     console.print(f"Wrote {len(prefs)} scripted pairs to {path} (j preferred {np.mean(y == 1):.0%}"
                   f", i preferred {np.mean(y == 0):.0%}, ties {np.mean(y == 0.5):.0%}).")
-    if (y == 0.5).all():
+    if prefs.all_ties:
         console.print("Every pair is a tie (equal returns), which OPPO cannot learn from; "
                       "under a constant reward per step score survival with --horizon H, H "
                       "above the segment length.")

@@ -147,9 +147,14 @@ class PreferenceSet:
                 raise self._row_error(row, f"start_{side} + length exceeds the episode's "
                                            f"{ep_len[row]} steps")
 
+    @property
+    def all_ties(self) -> bool:
+        """Whether every pair is a tie (y = 0.5): nothing in the set prefers anything."""
+        return bool((self.pairs["y"] == 0.5).all())
+
     def require_preferences(self) -> None:
-        """Refuse a set of ties only (y = 0.5 everywhere): nothing in it prefers anything."""
-        if (self.pairs["y"] == 0.5).all():
+        """Refuse a set of ties only (:attr:`all_ties`)."""
+        if self.all_ties:
             raise OPPOError("every preference pair is a tie (y = 0.5), so there is no "
                             "preference to learn; label pairs whose segments differ (a "
                             "constant reward per step ties every scripted pair: score survival "

@@ -47,10 +47,6 @@ def model_path(path: str | os.PathLike[str]) -> Path:
     return target if target.suffix else target.with_suffix(".zip")
 
 
-def is_file_object(target: Any) -> bool:
-    return hasattr(target, "read") or hasattr(target, "write")
-
-
 def write_model(path: ModelTarget, data: dict[str, Any],
                 weights: dict[str, torch.Tensor], optimizer: dict[str, torch.Tensor],
                 kind: str = "oppo") -> Path | None:
@@ -59,12 +55,10 @@ def write_model(path: ModelTarget, data: dict[str, Any],
     payload = {"data": json.dumps(header, indent=2).encode(),
                "weights.safetensors": save_tensors(_contiguous(weights)),
                "optimizer.safetensors": save_tensors(_contiguous(optimizer))}
-    if is_file_object(path):
-        assert not isinstance(path, str | os.PathLike)
-        _write_zip(path, payload)
-        return None
-    assert isinstance(path, str | os.PathLike)
-    return atomic_zip(model_path(path), payload)
+    if isinstance(path, str | os.PathLike):
+        return atomic_zip(model_path(path), payload)
+    _write_zip(path, payload)
+    return None
 
 
 # ----------------------------------------------------------------- writing and reading files
@@ -184,17 +178,18 @@ def read_json(blob: bytes, what: str) -> Any:
 def model_source(path: ModelTarget) -> Path | str:
     """What messages call a model file: its path (``.zip`` added where only that exists), or
     a file object's name."""
-    if is_file_object(path):
+    if not isinstance(path, str | os.PathLike):
         name = getattr(path, "name", None)
         return f"the model file object{f' {name}' if isinstance(name, str) else ''}"
-    assert isinstance(path, str | os.PathLike)
     source = Path(path)
     return model_path(source) if not source.exists() and model_path(source).exists() \
         else source
 
 
 def read_model(path: ModelTarget, kind: str = "oppo"
-               ) -> tuple[dict[str, Any], dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+               ) -> tuple[dict[str, Any], dict[str, torch.Tensor], dict[str, torch.Tensor],
+                          Path | str]:
+    """(data, weights, optimizer tensors, what messages call the file)."""
     source = model_source(path)
     if isinstance(source, Path) and not source.is_file():
         raise OPPOError(f"model file {source} does not exist")
@@ -225,7 +220,7 @@ def read_model(path: ModelTarget, kind: str = "oppo"
     except Exception as exc:  # safetensors raises its own error types for bad headers
         raise OPPOError(f"{source} has corrupt weights ({type(exc).__name__}); the file "
                         "is damaged") from None
-    return data, weights, optimizer
+    return data, weights, optimizer, source
 
 
 class ModelData:
@@ -389,10 +384,9 @@ def read_declared(path: ModelTarget, declared: tuple[Field, ...],
     """A model file read and checked against a class's declaration: (its fields' values,
     finite weights, optimizer tensors, the file's path). ``on_data`` sees the file's data
     entry as read, before any field is checked."""
-    data, weights, optimizer = read_model(path, kind)
+    data, weights, optimizer, source = read_model(path, kind)
     if on_data is not None:
         on_data(data)
-    source = model_source(path)
     check_finite(weights, source)
     return read_fields(data, declared, source), weights, optimizer, source
 
