@@ -73,7 +73,7 @@ PARAMETER_OBJECTS = ("encoder", "policy", "z_star", "state_stats", "optimizer",
 PENDING_CALLS = 8
 """Stateless predict calls whose state may still come back as an explicit-state loop's."""
 HELD_OUT_EVAL_PAIRS = 512
-"""Held-out pairs scored at each log dump (a fixed subset keeps logging cheap)."""
+"""Held-out decided pairs scored at each log dump (a fixed subset keeps logging cheap)."""
 
 
 @dataclass
@@ -349,7 +349,8 @@ class OPPO:
                 self.num_timesteps += 1
                 _check_diverged(metrics, self.num_timesteps)
                 for key, value in metrics.items():
-                    self.logger.record_mean(f"train/{key}", value)
+                    if not math.isnan(value):  # pref_accuracy of a batch of ties only
+                        self.logger.record_mean(f"train/{key}", value)
                 bar(metrics)
                 if log_interval > 0 and self.num_timesteps % log_interval == 0:
                     elapsed = time.perf_counter() - started
@@ -488,10 +489,12 @@ class OPPO:
     def _record_progress(self, val_prefs: PreferenceSet | None, data: TrajectoryDataset,
                          steps_per_second: float) -> None:
         if val_prefs is not None:
-            rows = np.arange(min(len(val_prefs), HELD_OUT_EVAL_PAIRS))
-            z_pos, z_neg, weight = self._embedded_pairs(data, val_prefs, rows)
-            self.logger.record("eval/pref_accuracy_heldout", float(
-                _preference_accuracy(self.z_star.detach(), z_pos, z_neg, weight)))
+            # Ties order nothing: scored are the first decided pairs; nothing without one.
+            rows = np.flatnonzero(val_prefs["y"] != 0.5)[:HELD_OUT_EVAL_PAIRS]
+            if rows.size:
+                z_pos, z_neg, weight = self._embedded_pairs(data, val_prefs, rows)
+                self.logger.record("eval/pref_accuracy_heldout", float(
+                    _preference_accuracy(self.z_star.detach(), z_pos, z_neg, weight)))
         self.logger.record("train/precision", self.precision, exclude="tensorboard")
         self.logger.record("time/iterations_per_second", steps_per_second)
         self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")

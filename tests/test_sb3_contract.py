@@ -1,5 +1,7 @@
 """The stable-baselines3 model contract: predict, evaluate_policy, callbacks, logger."""
 
+import csv
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -10,7 +12,7 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from oppo_sb import OPPO, OPPOError
+from oppo_sb import OPPO, OPPOError, PreferenceSet
 from tests.conftest import TINY
 
 
@@ -94,6 +96,20 @@ def test_logger_records_losses_accuracy_and_learning_rates(model, dataset, prefs
                 "eval/pref_accuracy_heldout", "time/iterations_per_second"):
         assert key in header
     assert len((tmp_path / "progress.csv").read_text().splitlines()) == 3
+
+
+def test_logger_leaves_ties_out_of_the_preference_accuracies(model, dataset, prefs, tmp_path):
+    """Ties order nothing: a batch or a held-out set of ties only logs no accuracy, not NaN."""
+    y = np.full(len(prefs), 0.5)
+    y[:2] = 1.0  # two decided training pairs; most batches of 4 hold ties only
+    split = np.where(np.arange(len(prefs)) < len(prefs) // 2, "train", "val")
+    ties = PreferenceSet({**prefs.pairs, "y": y, "split": split}, dict(prefs.metadata))
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(dataset, ties, total_steps=12, log_interval=1)
+    rows = list(csv.DictReader((tmp_path / "progress.csv").open()))
+    accuracy = [row["train/pref_accuracy"] for row in rows]
+    assert "" in accuracy and all(a == "" or 0 <= float(a) <= 1 for a in accuracy)
+    assert all(row.get("eval/pref_accuracy_heldout", "") == "" for row in rows)
 
 
 def test_tensorboard_log(env, dataset, prefs, tmp_path):
