@@ -31,7 +31,9 @@ segment (``oppo@z_high``, ``oppo@z_low``) and whole trajectory (``oppo@z_high_tr
 ``oppo@z_low_traj``, the paper's definition) and, for seed 0 without a variant, the z-space
 percentile (``zspace``);
 every OPPO row carries ``context_use``, the policy's action error with each window's own
-embedding, another window's and z*, and every OPPO run adds rows for its policy deployed
+embedding, another window's of the same episode, a shuffled window's and z* (``deploy`` adds
+a ``context`` row with the same-episode figure to runs made before it), and every OPPO run
+adds rows for its policy deployed
 with z* rescaled to the dataset embeddings' norm and with the embedding nearest to z*
 (``oppo@z*-rescaled``, ``oppo@z-nearest``). OPPO, OPPO-a and IQL+r_psi runs add a ``prefs``
 row: how their learned preferences (distance to z*, or the reward model's return) order 1000
@@ -874,10 +876,12 @@ def ray_installed() -> bool:
 
 
 def command_deploy(args: argparse.Namespace) -> None:
-    """Add the deployment-variant rows (:func:`deployment_rows`) and the extreme-context
-    rows (:func:`extreme_rows`) of finished OPPO runs that lack them, from each run's saved
-    final model (runs from before the harness made them)."""
+    """Add the deployment-variant rows (:func:`deployment_rows`), the extreme-context rows
+    (:func:`extreme_rows`), the ``prefs`` rows and the same-episode context-use figure
+    (``context`` rows) of finished OPPO runs that lack them, from each run's saved final
+    model (runs from before the harness made them)."""
     from oppo_sb import OPPO
+    from oppo_sb.analysis import context_use
     from oppo_sb.minari_io import as_trajectory_dataset
 
     _threads(args.threads)
@@ -931,6 +935,24 @@ def command_deploy(args: argparse.Namespace) -> None:
         print(f"{run.method} {run.dataset} seed {run.seed} {run.variant}: {describe(row)}",
               flush=True)
     print(f"{len(unscored)} runs scored on fresh pairs", flush=True)
+
+    # Runs from before the same-episode figure: measured again on their saved final model.
+    measured = {RunSpec.of({**r, "method": r["of"]}).key for r in rows
+                if r["method"] == "context"}
+    unmeasured = [RunSpec.of(r) for r in rows if r["method"] in ("oppo", "oppo-a")
+                  and "episode" not in r.get("context_use", {"episode": None})
+                  and RunSpec.of(r).key not in measured
+                  and RunSpec.of(r).final_model_file.exists()]
+    for run in unmeasured:
+        made = dataclasses.replace(run, command=invocation(),
+                                   date=datetime.date.today().isoformat())
+        use = context_use(model(run.final_model_file), data(run.dataset))
+        append_results([_row(made, "context", walls[run.key], of=run.method,
+                             context_use=dataclasses.asdict(use))], args.results)
+        print(f"{run.method} {run.dataset} seed {run.seed} {run.variant}: action error own "
+              f"{use.own:.4f}, same episode {use.episode:.4f}, shuffled {use.shuffled:.4f}",
+              flush=True)
+    print(f"{len(unmeasured)} runs' context use measured again", flush=True)
 
 
 def command_job(args: argparse.Namespace) -> None:

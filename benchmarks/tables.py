@@ -267,21 +267,34 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str,
     used = [r for r in rows if "context_use" in r and r["method"] in ("oppo", "oppo-a")]
     if used:
         keys = sorted({(r["dataset"], r["method"], r["labels"], r["variant"]) for r in used})
+        def error(group: list[dict[str, Any]], figure: str) -> str:
+            """The seeds' mean; over the seeds that measured it, counted, where only some did
+            (rows made before the figure existed lack it)."""
+            have = [r["context_use"][figure] for r in group if figure in r["context_use"]]
+            if not have:
+                return "-"
+            return f"{np.mean(have):.4f}" + (f" (n={len(have)})" if len(have) < len(group)
+                                             else "")
+
         block("(f) Does the policy read its context? Action error on 1000 dataset windows",
-              ["dataset", "method", "labels", "variant", "own z", "shuffled z", "deployed z*",
-               "action variance", "seeds"],
+              ["dataset", "method", "labels", "variant", "own z", "same-episode z",
+               "shuffled z", "deployed z*", "action variance", "seeds"],
               [[d, NAMES[m], str(n), v or "-",
-                *(f"{np.mean([r['context_use'][f] for r in group]):.4f}"
-                  for f in ("own", "shuffled", "deployed", "action_variance")),
+                *(error(group, f) for f in ("own", "episode", "shuffled", "deployed",
+                                            "action_variance")),
                 str(len(group))]
                for d, m, n, v in keys
                for group in [select(used, dataset=d, method=m, labels=n, variant=v)]],
               used, "MSE per action dimension of the final policy (dropout off) reconstructing "
               "each window's actions from its own embedding (the training condition), from "
-              "another window's, and from the deployment context z*, averaged over seeds. Own "
-              "close to shuffled means the actions barely depend on z, so no context can "
-              "steer the policy; z* well above shuffled means z* lies where the policy saw no "
-              "embedding.")
+              "another window's of the same episode (sharing no step with it where the "
+              "episode allows), from a shuffled window's, and from the deployment context z*, "
+              "averaged over seeds. Own close to shuffled means the actions barely depend on "
+              "z, so no context can steer the policy; same-episode close to own means z "
+              "carries what the episode is like (a context chosen once can supply that), "
+              "close to shuffled that it carries what this window's own actions were (no "
+              "context fixed for a whole episode can); z* well above shuffled means z* lies "
+              "where the policy saw no embedding.")
     deployed = [r for r in rows if r["method"].split("@")[-1] in ("z*-rescaled", "z-nearest")]
     if deployed:
         keys = sorted({(r["dataset"], r["method"].split("@")[0], r["labels"], r["variant"])
@@ -565,11 +578,36 @@ def reproduce(rows: Sequence[dict[str, Any]], results: str = "") -> str:
     return " ".join(parts)
 
 
+def run_of(row: dict[str, Any], method: str) -> tuple[Any, ...]:
+    """What names a run: ``method`` (the row's own, or ``of`` in a row measured after the
+    run) and the fields the harness keys runs by, older rows' defaults filled in."""
+    return (method, *(row.get(f) for f in ("dataset", "seed", "steps", "labels", "variant",
+                                           "preset")),
+            row.get("segment_len", 20), teacher(row))
+
+
+def with_later_measurements(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The rows with each ``context`` row (a figure of ``context_use`` measured after its
+    run, from the run's saved model, by ``harness.py deploy``) folded into its run's row: the
+    run's own figures stay, the later ones fill in what it lacks."""
+    rows = list(rows)
+    later = {run_of(r, r["of"]): r["context_use"] for r in rows if r["method"] == "context"}
+    merged = []
+    for r in rows:
+        if r["method"] == "context":
+            continue
+        extra = later.get(run_of(r, r["method"]))
+        if extra is not None and "context_use" in r:
+            r = {**r, "context_use": {**extra, **r["context_use"]}}
+        merged.append(r)
+    return merged
+
+
 def write_tables(rows: list[dict[str, Any]], path: Path,
                  command: str = "python benchmarks/harness.py table",
                  source: str = "benchmarks/results.jsonl") -> None:
     groups: dict[tuple[int, str], list[dict[str, Any]]] = defaultdict(list)
-    rows = [{**r, "variant": shown_variant(r)} for r in rows]
+    rows = [{**r, "variant": shown_variant(r)} for r in with_later_measurements(rows)]
     manipulation = [r for r in rows if "success_rate" in r and "@" not in r["method"]]
     robot_data = {r["dataset"] for r in manipulation}
     robot_prefs = [r for r in rows if r["dataset"] in robot_data and r["method"] == "prefs"]

@@ -863,9 +863,12 @@ def inspect_model(
                   f"{space.returns.mean():.2f}")
     use = context_use(model, data, segments, seed)
     console.print(f"action error (MSE) on {segments} windows: own z {use.own:.4f}, another "
-                  f"window's z {use.shuffled:.4f}, deployed context {use.deployed:.4f} "
-                  f"(action variance {use.action_variance:.4f}); the further own is "
-                  "below another's, the more the policy reads z.")
+                  f"window's of the same episode {use.episode:.4f}, a random window's "
+                  f"{use.shuffled:.4f}, deployed context {use.deployed:.4f} (action "
+                  f"variance {use.action_variance:.4f}); the further own is below a random "
+                  "window's, the more the policy reads z, and the nearer the same episode's "
+                  "is to own, the more z says what the episode is like rather than what "
+                  "this window's actions were.")
     if preferences is not None:
         from oppo_sb.analysis import preference_ordering
         from oppo_sb.preferences import PreferenceSet

@@ -55,6 +55,10 @@ class ContextUse:
     """Each window's own embedding: the training condition (hindsight information matching)."""
     shuffled: float
     """Another window's embedding."""
+    episode: float
+    """The embedding of another window of the same episode, sharing no step with it where
+    the episode allows: near ``own``, z carries what the episode is like (which a context
+    chosen once can supply); near ``shuffled``, what this window's actions were."""
     deployed: float
     """The deployment context (z* unless ``set_context`` chose another) for every window."""
     action_variance: float
@@ -79,15 +83,20 @@ def deployment_contexts(model: Any, data: TrajectoryDataset, windows: int = 1000
 def context_use(model: Any, data: TrajectoryDataset, windows: int = 1000, seed: int = 0,
                 chunk: int = 256) -> ContextUse:
     """Reconstruct the actions of ``windows`` random K-step windows with their own
-    embedding, a shuffled one and the deployment context (dropout off)."""
+    embedding, a shuffled one, another window's of the same episode and the deployment
+    context (dropout off)."""
     import torch
 
     from oppo_sb.oppo import him_loss
 
     rng = np.random.default_rng(seed)
-    batch = model._to_torch(data.sample_windows(rng, windows, model.config.context_len))
+    length = model.config.context_len
+    index = data.window_index(rng, windows, length)
+    batch = model._to_torch(data.gather(*index, length))
     own = model._encode_batch(batch, chunk)
     shuffled = own[torch.as_tensor(rng.permutation(len(own)), device=own.device)]
+    partners = data.gather(*data.partner_windows(rng, *index, length), length)
+    episode = model._encode_batch(model._to_torch(partners), chunk)
     deployed = torch.as_tensor(model.context, device=own.device).expand_as(own)
     model.policy.eval()
 
@@ -103,7 +112,7 @@ def context_use(model: Any, data: TrajectoryDataset, windows: int = 1000, seed: 
         return total / float(batch.mask.sum())
 
     actions = batch.actions[batch.mask]
-    return ContextUse(error(own), error(shuffled), error(deployed),
+    return ContextUse(error(own), error(shuffled), error(episode), error(deployed),
                       float(actions.var(0, unbiased=False).mean()))
 
 

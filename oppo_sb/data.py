@@ -214,6 +214,28 @@ class TrajectoryDataset:
         starts = np.maximum(end_steps - context_len + 1, 0)
         return positions, starts, end_steps - starts + 1
 
+    def partner_windows(self, rng: np.random.Generator, positions: np.ndarray,
+                        starts: np.ndarray, lengths: np.ndarray, context_len: int
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """For each window of :meth:`window_index`, another window of K steps (at most) from
+        the same episode, ending at a uniformly drawn step of those whose window shares no
+        step with it; in an episode too short for one, any other window of it (a one-step
+        episode: the same one)."""
+        ends = starts + lengths - 1
+        steps = self.lengths[positions]
+        before = np.maximum(ends - context_len + 1, 0)  # ends 0 .. end - K
+        after = np.maximum(steps - ends - context_len, 0)  # ends end + K .. steps - 1
+        disjoint = before + after
+        draw = rng.random(len(positions))
+        pick = (draw * disjoint).astype(np.int64)
+        other = np.where(pick < before, pick, ends + context_len + pick - before)
+        short = disjoint == 0
+        pick = (draw * np.maximum(steps - 1, 1)).astype(np.int64)  # any end but its own
+        other = np.where(short, np.where(pick < ends, pick, pick + 1), other)
+        other = np.minimum(other, steps - 1)
+        other_starts = np.maximum(other - context_len + 1, 0)
+        return positions, other_starts, other - other_starts + 1
+
     def sample_windows(self, rng: np.random.Generator, batch_size: int, context_len: int) -> Batch:
         """Windows from :meth:`window_index`, left-padded to K steps."""
         return self.gather(*self.window_index(rng, batch_size, context_len), context_len)

@@ -17,6 +17,7 @@ def test_a_policy_blind_to_z_scores_every_context_alike(trained, dataset):
         trained.policy.context.bias.zero_()
     use = context_use(trained, dataset, windows=200)
     assert use.own == pytest.approx(use.shuffled, rel=1e-5)
+    assert use.own == pytest.approx(use.episode, rel=1e-5)
     assert use.own == pytest.approx(use.deployed, rel=1e-5)
     assert use.own > 0 and use.action_variance == pytest.approx(
         dataset.actions.var(0).mean(), rel=0.2)  # 200 windows of the dataset's actions
@@ -30,11 +31,37 @@ def test_each_context_reaches_the_policy(env, dataset, prefs):
         trained.policy.context.weight.mul_(50.0)  # make the actions hinge on z
     use = context_use(trained, dataset, windows=200)
     assert use.shuffled != pytest.approx(use.own, rel=1e-3)
+    assert use.episode != pytest.approx(use.own, rel=1e-3)
     assert use.deployed != pytest.approx(use.own, rel=1e-3)
     with trained.using_context(np.full(trained.config.z_dim, 3.0, dtype=np.float32)):
         other = context_use(trained, dataset, windows=200)
     assert (other.own, other.shuffled) == (use.own, use.shuffled)  # same windows, same seed
     assert other.deployed != pytest.approx(use.deployed, rel=1e-3)
+
+
+def test_a_context_that_names_the_episode_serves_every_window_of_it(env, dataset, prefs):
+    """z a code of the episode (here its constant first state feature): another window of
+    the same episode restores the own-z error exactly, a shuffled window's z does not."""
+    from oppo_sb import TrajectoryDataset
+
+    trained = OPPO(env, config=TINY.replace(init="torch"), seed=0, device="cpu")
+    trained.learn(dataset, prefs, total_steps=20, log_interval=0)
+    rng = np.random.default_rng(0)
+    obs = [np.column_stack([np.full(40, e / 4), rng.normal(size=40)]).astype(np.float32)
+           for e in range(8)]
+    act = [rng.uniform(-1, 1, size=(40, 2)).astype(np.float32) for _ in range(8)]
+    data = TrajectoryDataset(obs, act, action_space=trained.action_space)
+    with torch.no_grad():
+        trained.policy.context.weight.mul_(50.0)  # make the actions hinge on z
+
+    def episode_code(batch, chunk=256):
+        first = (batch.states[..., 0] * batch.mask).sum(1) / batch.mask.sum(1)
+        return 3 * first[:, None].expand(-1, trained.config.z_dim).contiguous()
+
+    trained._encode_batch = episode_code
+    use = context_use(trained, data, windows=200)
+    assert use.episode == pytest.approx(use.own, rel=1e-6)
+    assert use.shuffled != pytest.approx(use.own, rel=1e-4)  # the control: z does matter
 
 
 def test_whole_episodes_are_encoded_in_one_pass(trained, dataset):

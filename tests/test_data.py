@@ -36,6 +36,24 @@ def test_windows_sample_episodes_in_proportion_to_length():
     assert abs(from_short - 0.1) < 0.02
 
 
+def test_partner_windows_come_from_the_same_episode_and_share_no_step_where_it_can():
+    obs, act = _episodes([1, 6, 60])
+    ds, K = TrajectoryDataset(obs, act), 10
+    rng = np.random.default_rng(0)
+    index = ds.window_index(rng, 3000, K)
+    positions, starts, lengths = ds.partner_windows(rng, *index, K)
+    assert (positions == index[0]).all() and (lengths >= 1).all() and (lengths <= K).all()
+    ends, own_ends = starts + lengths - 1, index[1] + index[2] - 1
+    assert (starts == np.maximum(ends - K + 1, 0)).all()  # K-step windows, as window_index
+    assert (ends < ds.lengths[positions]).all()
+    one, short, long = (positions == p for p in range(3))
+    assert (ends[one] == 0).all()  # a one-step episode has no other window
+    assert (ends[short] != own_ends[short]).all()  # 6 steps: any other window of it
+    assert (np.abs(ends[long] - own_ends[long]) >= K).all()  # 60 steps: a disjoint one
+    reach = np.bincount(ends[long], minlength=60)  # every disjoint end is drawn
+    assert (reach > 0).all()
+
+
 def test_gather_reads_the_exact_segment():
     obs, act = _episodes([8, 12])
     ds = TrajectoryDataset(obs, act, episode_ids=[7, 3])

@@ -420,8 +420,12 @@ def test_context_use_gets_a_table(tmp_path):
                  "near_return": 1.0, "mean_window_return": 0.5})
     out = tmp_path / "RESULTS.md"
     tables.write_tables(rows, out)
-    assert "| hopper-medium | OPPO | 1000 | - | 0.1000 | 0.3000 | 0.2500 | 0.4000 | 2 |" \
-        in out.read_text()
+    assert "| hopper-medium | OPPO | 1000 | - | 0.1000 | - | 0.3000 | 0.2500 | 0.4000 | 2 |" \
+        in out.read_text()  # rows from before the same-episode figure
+    rows[1] = {**rows[1], "context_use": {**use, "episode": 0.28}}
+    tables.write_tables(rows, out)
+    assert "| OPPO | 1000 | - | 0.1000 | 0.2800 (n=1) | 0.3000 | 0.2500 | 0.4000 | 2 |" \
+        in out.read_text()  # the seeds that measured it, counted
 
 
 def test_preference_orderings_get_a_table_and_rerun_as_their_runs(tmp_path):
@@ -525,6 +529,42 @@ def test_deploy_adds_the_deployment_rows_of_saved_runs(tmp_path, monkeypatch, tr
     assert "(i) Do the learned preferences order pairs" in out.read_text()
     tables.write_tables([*rows[:3], {**rows[0], "method": "oppo@z_high"}], out)
     assert "(g) Where to deploy" not in out.read_text()  # z_high / z_low are table (b)
+
+
+def test_deploy_measures_the_same_episode_context_of_runs_made_before_it(
+        tmp_path, monkeypatch, trained, dataset):
+    import argparse
+    import dataclasses
+
+    import oppo_sb.minari_io
+    from oppo_sb.analysis import context_use
+
+    monkeypatch.setattr(harness, "RUNS", tmp_path / "runs")
+    monkeypatch.setattr(oppo_sb.minari_io, "as_trajectory_dataset", lambda spec: dataset)
+    use = dataclasses.asdict(context_use(trained, dataset))
+    before = {k: v for k, v in use.items() if k != "episode"}
+    extra = {"segment_len": 5, "data": {}, "date": "today", "wall_s": 1.0}  # no horizon yet
+    old = {**_row("oppo", 0, 50.0), **extra, "context_use": before}
+    new = {**_row("oppo", 1, 50.0), **extra, "context_use": use}  # measured it: left alone
+    for row in (old, new):
+        harness.RunSpec.of(row).final_model_file.parent.mkdir(parents=True, exist_ok=True)
+        trained.save(harness.RunSpec.of(row).final_model_file)
+    results = tmp_path / "r.jsonl"
+    harness.append_results([old, new], results)
+    monkeypatch.setattr(harness, "deployment_rows", lambda *a: [])  # other passes: not here
+    monkeypatch.setattr(harness, "extreme_rows", lambda *a: [])
+    monkeypatch.setattr(harness, "prefs_row", lambda spec, *a: harness._row(
+        spec, "prefs", 1, of=spec.method, accuracy=0.5, pairs=1))
+    harness.command_deploy(argparse.Namespace(threads=1, results=results))
+    rows = [r for r in harness.load_results(results) if r["method"] == "context"]
+    assert [(r["of"], r["seed"]) for r in rows] == [("oppo", 0)]
+    assert rows[0]["context_use"] == pytest.approx(use)  # the same model, windows and seed
+    harness.command_deploy(argparse.Namespace(threads=1, results=results))  # nothing to do
+    assert sum(r["method"] == "context" for r in harness.load_results(results)) == 1
+    out = tmp_path / "RESULTS.md"
+    tables.write_tables(harness.load_results(results), out)
+    assert f"| {use['own']:.4f} | {use['episode']:.4f} | {use['shuffled']:.4f} |" \
+        in out.read_text()  # both seeds have it now: no (n=1)
 
 
 def test_deployment_contexts_are_z_star_sized_and_a_real_embedding(trained, dataset):

@@ -79,6 +79,7 @@ def test_end_to_end_build_label_train_evaluate(store):
     assert inspected.exit_code == 0, inspected.output
     assert "z* percentile" in inspected.output and (store / "z.png").exists()
     assert "own z" in inspected.output and "deployed context" in inspected.output
+    assert "same episode" in " ".join(inspected.output.split())  # rich wraps lines
     assert "observations: 2 numbers; actions: 2 numbers" in inspected.output
     ordered = invoke("inspect", store / "m.zip", "--segments", "50", "-p", store / "prefs")
     assert ordered.exit_code == 0, ordered.output
