@@ -35,9 +35,13 @@ def test_round_trip_through_file_objects(trained, tmp_path, dataset):
 
     from oppo_sb.reward import RewardModel
 
+    def entries(source):  # the archive's files (its entries' time stamps aside)
+        with zipfile.ZipFile(source) as zf:
+            return {name: zf.read(name) for name in zf.namelist()}
+
     buffer = io.BytesIO()
     assert trained.save(buffer) is None
-    assert buffer.getvalue() == trained.save(tmp_path / "m.zip").read_bytes()
+    assert entries(buffer) == entries(trained.save(tmp_path / "m.zip"))
     buffer.seek(0)
     assert np.array_equal(_rollout(trained), _rollout(OPPO.load(buffer)))
     with open(tmp_path / "m.zip", "rb") as fh:
