@@ -120,7 +120,8 @@ def cannot_run(method: str, env_id: str) -> str | None:
 
 
 def check_same_data(rows: list[dict[str, Any]], dataset: str, stamp: dict[str, Any],
-                    results: Path) -> None:
+                    results: Path, fix: str = "pass --results <new file> to start a table "
+                                              "for this build") -> None:
     """Refuse to add rows on data other than the rows already in the results file used."""
     def say(d: dict[str, Any]) -> str:
         return f"{d['episodes']} episodes, {d['steps']} steps, mean return {d['return_mean']}"
@@ -129,8 +130,7 @@ def check_same_data(rows: list[dict[str, Any]], dataset: str, stamp: dict[str, A
         if row["dataset"] == dataset and row.get("data", stamp) != stamp:
             raise SystemExit(
                 f"{results.name} holds {dataset} rows measured on another build of it "
-                f"({say(row['data'])}; this one: {say(stamp)}); pass --results <new file> "
-                "to start a table for this build")
+                f"({say(row['data'])}; this one: {say(stamp)}); {fix}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -903,8 +903,16 @@ def command_deploy(args: argparse.Namespace) -> None:
             if run.method == "oppo" else ()
         return f"{run.method}@z-nearest" not in have, extremes
 
-    runs = [RunSpec.of(r) for r in rows if r["method"] in ("oppo", "oppo-a")
-            and RunSpec.of(r).final_model_file.exists()]
+    def saved(run: RunSpec) -> bool:
+        return (run.final_model_file if run.method != "iql+rpsi"
+                else reward_model_file(run)).exists()
+
+    scored = [RunSpec.of(r) for r in rows if r["method"] in ("oppo", "oppo-a", "iql+rpsi")]
+    # Saved models are named by run, not by build: measure only on the build the rows used.
+    for dataset in sorted({run.dataset for run in scored if saved(run)}):
+        check_same_data(rows, dataset, data_stamp(dataset)[0], args.results,
+                        "deploy its runs where their build and saved models are")
+    runs = [run for run in scored if run.method != "iql+rpsi" and saved(run)]
     todo = [(run, *need) for run in runs if any(need := missing(run))]
     walls = {RunSpec.of(r).key: r["wall_s"] for r in rows}
     for run, deploy, extremes in todo:
@@ -919,10 +927,8 @@ def command_deploy(args: argparse.Namespace) -> None:
             describe(r) for r in added), flush=True)
     print(f"{len(todo)} runs deployed", flush=True)
 
-    scored = [RunSpec.of(r) for r in rows if r["method"] in ("oppo", "oppo-a", "iql+rpsi")]
     unscored = [run for run in scored if "prefs" not in present.get(run.key, set())
-                and (run.final_model_file if run.method != "iql+rpsi"
-                     else reward_model_file(run)).exists()]
+                and saved(run)]
     for run in unscored:
         made = dataclasses.replace(run, command=invocation(),
                                    date=datetime.date.today().isoformat())

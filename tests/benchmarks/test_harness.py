@@ -492,6 +492,7 @@ def test_deploy_adds_the_deployment_rows_of_saved_runs(tmp_path, monkeypatch, tr
 
     monkeypatch.setattr(harness, "RUNS", tmp_path / "runs")
     monkeypatch.setattr(oppo_sb.minari_io, "as_trajectory_dataset", lambda spec: dataset)
+    monkeypatch.setattr(harness, "data_stamp", lambda d: ({}, "oppo_sb/PointGoal-v0"))
     extra = {"segment_len": 5, "data": {}, "date": "today", "wall_s": 1.0, "horizon": 5}
     old, other = {**_row("oppo", 0, 50.0), **extra}, {**_row("bc", 0, 30.0), **extra}
     missing = {**_row("oppo", 2, 45.0), **extra}  # its model is gone: left as it is
@@ -541,9 +542,11 @@ def test_deploy_measures_the_same_episode_context_of_runs_made_before_it(
 
     monkeypatch.setattr(harness, "RUNS", tmp_path / "runs")
     monkeypatch.setattr(oppo_sb.minari_io, "as_trajectory_dataset", lambda spec: dataset)
+    stamp = {"episodes": 30, "steps": 600, "return_mean": -20.0}  # the rows' build
+    monkeypatch.setattr(harness, "data_stamp", lambda d: (stamp, "oppo_sb/PointGoal-v0"))
     use = dataclasses.asdict(context_use(trained, dataset))
     before = {k: v for k, v in use.items() if k != "episode"}
-    extra = {"segment_len": 5, "data": {}, "date": "today", "wall_s": 1.0}  # no horizon yet
+    extra = {"segment_len": 5, "data": stamp, "date": "today", "wall_s": 1.0}  # no horizon
     old = {**_row("oppo", 0, 50.0), **extra, "context_use": before}
     new = {**_row("oppo", 1, 50.0), **extra, "context_use": use}  # measured it: left alone
     for row in (old, new):
@@ -561,6 +564,10 @@ def test_deploy_measures_the_same_episode_context_of_runs_made_before_it(
     assert rows[0]["context_use"] == pytest.approx(use)  # the same model, windows and seed
     harness.command_deploy(argparse.Namespace(threads=1, results=results))  # nothing to do
     assert sum(r["method"] == "context" for r in harness.load_results(results)) == 1
+    other_build = {"episodes": 9, "steps": 99, "return_mean": 1.0}  # saved models of it
+    monkeypatch.setattr(harness, "data_stamp", lambda d: (other_build, "oppo_sb/PointGoal-v0"))
+    with pytest.raises(SystemExit, match="another build of it"):
+        harness.command_deploy(argparse.Namespace(threads=1, results=results))
     out = tmp_path / "RESULTS.md"
     tables.write_tables(harness.load_results(results), out)
     assert f"| {use['own']:.4f} | {use['episode']:.4f} | {use['shuffled']:.4f} |" \
