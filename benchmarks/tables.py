@@ -651,8 +651,8 @@ def aim_rows(source: str, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """One results file's standing against the aim, dataset by dataset, at the longest
     budget where OPPO (with its table-f figures) and IQL+r_psi were both measured with the
     default config and labels."""
-    plain = [r for r in rows if shown_variant(r) == "" and r["labels"] == DEFAULT_LABELS
-             and "success_rate" not in r]
+    plain = [r for r in with_later_measurements(rows) if shown_variant(r) == ""
+             and r["labels"] == DEFAULT_LABELS and "success_rate" not in r]
     return [a for d in sorted({r["dataset"] for r in plain})
             if (a := _standing(source, d, select(plain, dataset=d)))]
 
@@ -660,7 +660,8 @@ def aim_rows(source: str, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 def other_label_aim_rows(source: str, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """:func:`aim_rows` on each other label set that OPPO ran (table a'): OPPO in its row's
     config, IQL+r_psi and OPPO's z_low on the same labels."""
-    shown = [{**r, "variant": shown_variant(r)} for r in rows if "success_rate" not in r]
+    shown = [{**r, "variant": shown_variant(r)} for r in with_later_measurements(rows)
+             if "success_rate" not in r]
     out = []
     for d, n, h, v in other_label_sets(shown):
         if a := _standing(source, d, on_label_set(shown, d, n, h, v)):
@@ -681,12 +682,26 @@ def _standing(source: str, d: str, here: list[dict[str, Any]]) -> dict[str, Any]
     mine = [r for r in oppo if (r["steps"], r["preset"]) == (steps, preset)]
     own = float(np.mean([r["context_use"]["own"] for r in mine]))
     shuffled = float(np.mean([r["context_use"]["shuffled"] for r in mine]))
+    episode = [r["context_use"]["episode"] for r in mine if "episode" in r["context_use"]]
     low = select(here, method="oppo@z_low")
     return {"source": source, "dataset": d, "steps": steps, "preset": preset,
             "lower": 1 - own / shuffled, "own": own, "shuffled": shuffled,
+            "episode": float(np.mean(episode)) if episode else None,
+            "episode_seeds": len(episode), "seeds": len(mine),
             "z_low": verdict(mine, low) if low else "-",
             "rpsi": verdict(mine, select(here, method="iql+rpsi")),
             "cells": f"{cell(mine)} against {cell(select(here, method='iql+rpsi'))}"}
+
+
+ERRORS_HEADER = "own / same-episode / shuffled z error"
+
+
+def _errors(a: dict[str, Any]) -> str:
+    """One aim row's table-f errors: own, same episode (over the seeds that measured it),
+    shuffled, and how much lower own is than shuffled."""
+    episode = "-" if a["episode"] is None else f"{a['episode']:.4f}" + (
+        f" (n={a['episode_seeds']})" if a["episode_seeds"] < a["seeds"] else "")
+    return f"{a['own']:.4f} / {episode} / {a['shuffled']:.4f} ({a['lower']:.0%} lower)"
 
 
 def aim_section(results: dict[str, list[dict[str, Any]]]) -> list[str]:
@@ -699,8 +714,7 @@ def aim_section(results: dict[str, list[dict[str, Any]]]) -> list[str]:
     found = sorted((a for source, rows in results.items() for a in aim_rows(source, rows)),
                    key=order)
     body = [[a["dataset"], f"`{a['source']}`", f"{a['steps']}, {a['preset']}",
-             f"{a['own']:.4f} / {a['shuffled']:.4f} ({a['lower']:.0%} lower)", a["z_low"],
-             a["rpsi"], a["cells"]] for a in found]
+             _errors(a), a["z_low"], a["rpsi"], a["cells"]] for a in found]
     lines = ["## The aim, across the results files", "",
              f"The aim: at >= {AIM_STEPS} gradient steps OPPO's policy reads z (its action "
              f"error with its own z at least {AIM_READS_Z:.0%} below a shuffled z, table f), "
@@ -708,10 +722,14 @@ def aim_section(results: dict[str, list[dict[str, Any]]]) -> list[str]:
              f"pipeline on the same labels) on at least 4 of the {len(AIM_DATASETS)} MuJoCo "
              "datasets. Each row is one results file (one machine's build of the data) at "
              "the longest budget where OPPO and IQL+r_psi were both measured (default config, "
-             f"{DEFAULT_LABELS} labels); verdicts as in each file's summary.", ""]
+             f"{DEFAULT_LABELS} labels); verdicts as in each file's summary. The middle "
+             "error is under another window's z from the same episode (table f; - where no "
+             "run measured it): near the own-z error, z says what the episode is like, which "
+             "a context chosen once for an episode can supply; near the shuffled one, it "
+             "says what the window's own actions were.", ""]
     if not body:
         return [*lines, "Nothing measured yet.", ""]
-    lines += markdown(["dataset", "results", "budget", "own / shuffled z error",
+    lines += markdown(["dataset", "results", "budget", ERRORS_HEADER,
                        "z* > z_low", "OPPO >= IQL+r_psi", "cells"], body)
 
     def count(at_least: int | None) -> tuple[list[str], list[str]]:
@@ -745,11 +763,10 @@ def aim_section(results: dict[str, list[dict[str, Any]]]) -> list[str]:
                   "Each OPPO config and label set of table (a') (the public code's teacher "
                   "scores the 200 steps from a segment's start), against IQL+r_psi on the same "
                   "labels; not counted above, which reads the default config and labels.", "",
-                  *markdown(["dataset", "results", "labels", "budget", "own / shuffled z error",
+                  *markdown(["dataset", "results", "labels", "budget", ERRORS_HEADER,
                              "z* > z_low", "OPPO >= IQL+r_psi", "cells"],
                             [[a["dataset"], f"`{a['source']}`", a["labels"],
-                              f"{a['steps']}, {a['preset']}",
-                              f"{a['own']:.4f} / {a['shuffled']:.4f} ({a['lower']:.0%} lower)",
+                              f"{a['steps']}, {a['preset']}", _errors(a),
                               a["z_low"], a["rpsi"], a["cells"]] for a in other]), ""]
     return lines
 

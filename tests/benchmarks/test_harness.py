@@ -950,6 +950,9 @@ def test_the_aim_counts_each_dataset_at_its_longest_budget(tmp_path):
     long_win = [_aim_row("oppo", s, 50.0 + s, 30000, own=0.1) for s in (0, 1)] + \
         [_aim_row("iql+rpsi", s, 30.0 + s, 30000) for s in (0, 1)] + \
         [_aim_row("oppo@z_low", s, 5.0, 30000) for s in (0, 1)]
+    later = _aim_row("context", 0, None, 30000, own=0.1)  # seed 0 measured again, by deploy
+    long_win.append({**later, "of": "oppo", "context_use": {**later["context_use"],
+                                                            "episode": 0.18}})
     # walker2d: OPPO ahead at 2000 steps in one file, behind at 30000 in another
     short_win = [_aim_row("oppo", s, 40.0 + s, 2000, "walker2d-medium", own=0.19)
                  for s in (0, 1)] + \
@@ -960,10 +963,10 @@ def test_the_aim_counts_each_dataset_at_its_longest_budget(tmp_path):
     out = tmp_path / "AIM.md"
     tables.write_aim({"a.jsonl": long_win + short_win, "b.jsonl": long_loss}, out, "cmd")
     text = out.read_text()
-    assert "| hopper-medium | `a.jsonl` | 30000, cpu | 0.1000 / 0.2000 (50% lower) | holds " \
-           "| holds |" in text
+    assert "| hopper-medium | `a.jsonl` | 30000, cpu | 0.1000 / 0.1800 (n=1) / 0.2000 (50% " \
+           "lower) | holds | holds |" in text
     assert "| walker2d-medium | `a.jsonl` | 2000, cpu |" in text
-    assert "| walker2d-medium | `b.jsonl` | 30000, cpu | 0.1900 / 0.2000 (5% lower) | - " \
+    assert "| walker2d-medium | `b.jsonl` | 30000, cpu | 0.1900 / - / 0.2000 (5% lower) | - " \
            "| does not hold |" in text
     # walker2d's longest budget (30000, file b) does not hold, so only hopper counts
     assert "At >= 30000 steps: OPPO >= IQL+r_psi holds on 1 of 6 datasets (hopper-medium;" \
@@ -988,11 +991,11 @@ def test_the_aim_lists_other_label_sets_apart_and_does_not_count_them(tmp_path):
     out = tmp_path / "AIM.md"
     tables.write_aim({"a.jsonl": rows}, out, "cmd")
     main, other = out.read_text().split("## The same figures on other label sets")
-    assert "| hopper-medium | `a.jsonl` | 30000, cpu | 0.1000 / 0.2000 (50% lower) | - " \
+    assert "| hopper-medium | `a.jsonl` | 30000, cpu | 0.1000 / - / 0.2000 (50% lower) | - " \
            "| does not hold | 20.5 +- 0.5 (n=2) against 30.5 +- 0.5 (n=2) |" in main
     assert "At >= 30000 steps: OPPO >= IQL+r_psi holds on 0 of 6 datasets" in main
     assert "| hopper-medium | `a.jsonl` | 50000 labels, 200-step teacher; OPPO alpha=0.05 | " \
-           "30000, cpu | 0.1200 / 0.2000 (40% lower) | holds | holds | 60.5 +- 0.5 (n=2) " \
+           "30000, cpu | 0.1200 / - / 0.2000 (40% lower) | holds | holds | 60.5 +- 0.5 (n=2) " \
            "against 40.5 +- 0.5 (n=2) |" in other
 
 
