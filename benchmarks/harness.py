@@ -403,6 +403,8 @@ def job_oppo(spec: RunSpec) -> list[dict[str, Any]]:
         extra["best_eval"] = progress["best"]
     if progress.get("curve"):
         extra["eval_curve"] = progress["curve"]
+    if progress.get("context_curve"):
+        extra["context_curve"] = progress["context_curve"]
     if successes is not None:
         extra["success_rate"] = float(successes.mean())
     rows = [_score_row(spec, spec.method, returns.tolist(), wall, data.ref_scores, **extra),
@@ -422,7 +424,8 @@ def job_oppo(spec: RunSpec) -> list[dict[str, Any]]:
                 print(f"no figure: {exc}", file=sys.stderr)
                 picture = None
             base = {k: v for k, v in rows[0].items()
-                    if k not in ("success_rate", "context_use", "best_eval", "eval_curve")}
+                    if k not in ("success_rate", "context_use", "best_eval", "eval_curve",
+                                 "context_curve")}
             rows.append({**base, "method": "zspace", "percentile": space.percentile,
                          "near_return": space.near_return(),
                          "mean_window_return": float(space.returns.mean()),
@@ -525,9 +528,12 @@ def train_resumably(spec: RunSpec, data: Any, prefs: Any, config: Any,
     code reports that best-so-far figure; it is optimistic: the best of many noisy
     evaluations), and every evaluation is listed as [step, normalised score] in "curve"
     (raw without reference scores), so a decline after the best can be told from the luck
-    of one evaluation. Returns the final model and {"wall_s", "step", "best", "curve"}
-    ("curve" only with ``track_best``, and only for a run that kept it from its start)."""
+    of one evaluation, and [step, own, same-episode, shuffled] action errors (table f's) in
+    "context_curve". Returns the final model and {"wall_s", "step", "best", "curve",
+    "context_curve"} ("curve" only with ``track_best``, and only for a run that kept it
+    from its start)."""
     from oppo_sb import OPPO
+    from oppo_sb.analysis import context_use
     from oppo_sb.envs.evaluation import evaluate_returns
     from oppo_sb.minari_io import normalized_score
     from oppo_sb.training import train
@@ -567,6 +573,11 @@ def train_resumably(spec: RunSpec, data: Any, prefs: Any, config: Any,
             if "curve" in progress:  # absent when resuming a run begun before curves
                 progress["curve"].append(
                     [model.num_timesteps, score if normalized is None else normalized])
+            # What the policy reads in z at this checkpoint (a run resumed from before this
+            # figure begins it midway; its first step says where).
+            use = context_use(model, data)
+            progress.setdefault("context_curve", []).append(
+                [model.num_timesteps, use.own, use.episode, use.shuffled])
         write_atomically(progress_file, json.dumps(progress))
 
     model = train(data, prefs, config, spec.steps, final, seed=spec.seed,

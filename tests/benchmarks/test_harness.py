@@ -668,6 +668,14 @@ def test_track_best_keeps_the_best_checkpoint_evaluation(tmp_path, monkeypatch, 
 
     assert progress["curve"] == [[step, normalized_score(score, dataset.ref_scores)]
                                  for step, score in ((10, -30.0), (20, -10.0), (30, -20.0))]
+    # table f's errors at each checkpoint: the last one's are the final model's
+    from oppo_sb import OPPO
+    from oppo_sb.analysis import context_use
+
+    assert [row[0] for row in progress["context_curve"]] == [10, 20, 30]
+    final = context_use(OPPO.load(_spec(track_best=True).final_model_file), dataset)
+    assert progress["context_curve"][-1][1:] == pytest.approx(
+        [final.own, final.episode, final.shuffled], rel=1e-5)
 
     # a run begun before curves were kept resumes without one (no half-covered first half)
     spec = _spec(track_best=True, steps=40)
