@@ -315,17 +315,21 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str,
     if tracked:
         block("(h) Final policy against the best evaluation seen during training",
               ["dataset", "method", "labels", "variant", "seed", "final", "best (step)",
-               "mean evaluation, first half / second half"],
+               "mean evaluation, first half / second half",
+               "action error own / same-episode / shuffled z, first checkpoint -> final"],
               [[r["dataset"], NAMES.get(r["method"], r["method"]), str(r["labels"]),
                 r["variant"] or "-", str(r["seed"]), f"{r['normalized']:.1f}",
                 f"{r['best_eval']['normalized']:.1f} ({r['best_eval']['step']})",
-                curve_halves(r)] for r in tracked], tracked,
+                curve_halves(r), context_drift(r)] for r in tracked], tracked,
               "Runs with `--track-best` evaluate every checkpoint; the best of those noisy "
               "evaluations is optimistic (the public code reports it), the final policy is "
-              "what the other tables show. The last column averages the checkpoint "
-              "evaluations of the run's first and second half of steps (the final one "
-              "included), so a decline after an early best is told from one lucky "
-              "evaluation (rows made before runs kept every evaluation show -).")
+              "what the other tables show. The mean-evaluation column averages the "
+              "checkpoint evaluations of the run's first and second half of steps (the final "
+              "one included), so a decline after an early best is told from one lucky "
+              "evaluation (rows made before runs kept every evaluation show -). The last "
+              "column gives table (f)'s errors at the first checkpoint that measured them "
+              "(its step in brackets) and at the final one: what the policy learns to read "
+              "in z as training goes on (rows made before runs kept them show -).")
     ordered = [r for r in rows if r["method"] == "prefs"]
     if ordered:
         block(ORDERING_TITLE, *ordering_table(ordered), ordered, ordering_note(ordered))
@@ -355,6 +359,17 @@ def curve_halves(row: dict[str, Any]) -> str:
     if not first or not second:
         return "-"
     return f"{sum(first) / len(first):.1f} / {sum(second) / len(second):.1f}"
+
+
+def context_drift(row: dict[str, Any]) -> str:
+    """Table (f)'s own / same-episode / shuffled errors at a run's first checkpoint that
+    measured them and at its last (``context_curve``)."""
+    curve = row.get("context_curve")
+    if not curve:
+        return "-"
+    (step, *first), (_, *last) = curve[0], curve[-1]
+    return " -> ".join(" / ".join(f"{v:.3f}" for v in errors) for errors in (first, last)) \
+        + f" (from {step})"
 
 
 MANIPULATION_CONTEXTS = ("", "@z_high", "@z_low", "@z_high_traj", "@z_low_traj",

@@ -802,12 +802,17 @@ def test_tracked_runs_show_final_and_best_apart(tmp_path):
     out = tmp_path / "RESULTS.md"
     tables.write_tables([row], out)
     text = out.read_text()
-    assert "| hopper-medium | OPPO | 1000 | alpha=0.05 | 0 | 20.0 | 31.3 (1000) | - |" in text
-    # every evaluation kept: the halves of the run's steps are averaged apart
+    assert "| hopper-medium | OPPO | 1000 | alpha=0.05 | 0 | 20.0 | 31.3 (1000) | - | - |" \
+        in text
+    # every evaluation kept: the halves of the run's steps are averaged apart, and table f's
+    # errors shown at the first checkpoint that measured them and the last
     curved = {**row, "eval_curve": [[10000, 30.0], [15000, 32.0], [20000, 20.0],
-                                    [30000, 18.0]]}
+                                    [30000, 18.0]],
+              "context_curve": [[15000, 0.3, 0.45, 0.5], [20000, 0.29, 0.5, 0.52],
+                                [30000, 0.27, 0.54, 0.56]]}
     tables.write_tables([curved], out)
-    assert "| 0 | 20.0 | 31.3 (1000) | 31.0 / 19.0 |" in out.read_text()
+    assert "| 0 | 20.0 | 31.3 (1000) | 31.0 / 19.0 | 0.300 / 0.450 / 0.500 -> 0.270 / 0.540 / " \
+        "0.560 (from 15000) |" in out.read_text()
     assert "--datasets  " not in text  # tables without rows print no reproduce line
     # a z-space row copied from that run (as rows made before the fix did) is no second run
     space = {**row, "method": "zspace", "percentile": 99.0, "near_return": 1.0,
