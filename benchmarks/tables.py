@@ -396,15 +396,16 @@ def context_table(runs: Sequence[dict[str, Any]], contexts: Sequence[dict[str, A
         where = {"dataset": d, "steps": steps, "labels": n, "variant": v}
         group = select(runs, method=m, **where)
         use = [r["context_use"] for r in group if "context_use" in r]
-        errors = " / ".join(f"{np.mean([u[f] for u in use]):.3f}"
-                            for f in ("own", "shuffled", "deployed")) if use else "-"
+        errors = " / ".join(f"{np.mean(have):.3f}" if (have := [u[f] for u in use if f in u])
+                            else "-" for f in ("own", "episode", "shuffled", "deployed")) \
+            if use else "-"
         body.append([d, NAMES[m], str(steps), str(n), v or "-", str(len(group)),
                      *(outcome(group if not c else select(contexts, method=m + c, **where))
                        for c in MANIPULATION_CONTEXTS), errors])
     return (["dataset", "method", "steps", "labels", "variant", "seeds", "z*",
              "z_high (segment)", "z_low (segment)", "z_high (trajectory)",
              "z_low (trajectory)", "z* rescaled", "nearest embedding",
-             "action error own / shuffled / z*"], body)
+             "action error own / same-episode / shuffled / z*"], body)
 
 
 def manipulation_section(rows: list[dict[str, Any]],
