@@ -392,8 +392,11 @@ def test_manipulation_contexts_report_success_and_context_use(tmp_path):
             {**_row("oppo@z-nearest", 0, None, dataset=lift), "score": 16.4}]
     out = tmp_path / "RESULTS.md"
     tables.write_tables(rows, out)
-    assert "| 1 | 110.2 (4%) | 40.0 (30%) | - | - | - | - | 16.4 | 0.100 / 0.300 / 0.250 |" \
-        in out.read_text().split("## Manipulation")[1]
+    assert "| 1 | 110.2 (4%) | 40.0 (30%) | - | - | - | - | 16.4 | 0.100 / - / 0.300 / 0.250 |" \
+        in out.read_text().split("## Manipulation")[1]  # from before the same-episode figure
+    rows[0]["context_use"] = {**use, "episode": 0.28}
+    tables.write_tables(rows, out)
+    assert "| 16.4 | 0.100 / 0.280 / 0.300 / 0.250 |" in out.read_text()
 
 
 def test_context_rows_carry_the_success_rate_of_envs_that_report_one(monkeypatch):
