@@ -956,10 +956,9 @@ def command_deploy(args: argparse.Namespace) -> None:
     # Runs from before the same-episode figure: measured again on their saved final model.
     measured = {RunSpec.of({**r, "method": r["of"]}).key for r in rows
                 if r["method"] == "context"}
-    unmeasured = [RunSpec.of(r) for r in rows if r["method"] in ("oppo", "oppo-a")
-                  and "episode" not in r.get("context_use", {"episode": None})
-                  and RunSpec.of(r).key not in measured
-                  and RunSpec.of(r).final_model_file.exists()]
+    unmeasured = [run for r in rows if r["method"] in ("oppo", "oppo-a")
+                  and "context_use" in r and "episode" not in r["context_use"]
+                  and (run := RunSpec.of(r)).key not in measured and saved(run)]
     for run in unmeasured:
         made = dataclasses.replace(run, command=invocation(),
                                    date=datetime.date.today().isoformat())
