@@ -24,8 +24,9 @@ class OPPOConfig:
     level, except walker2d-medium, where 0.5 led at 2,000 steps). At 10,000 steps on
     walker2d-medium, three seeds each, 0.05, 0.1 and 0.5 are not told apart (the seed
     spreads of ``RESULTS-xeon.md``'s table e overlap, 0.5 highest on the mean); the
-    30,000-step comparison on hopper-medium-replay has three seeds of 0.5 and one each of
-    0.05 and 0.1 so far (``benchmarks/RESULTS-epyc3.md`` table e, 0.5 ahead on the mean).
+    30,000-step comparison on hopper-medium-replay has three seeds of 0.5 and 0.1 and two of
+    0.05 so far (``benchmarks/RESULTS-epyc3.md`` table e: 0.5 and 0.1 level on the mean,
+    0.05 below them, the spreads overlapping), so 0.1 stays.
     The code's ``z_dim=8`` did not beat 16.
     Setting ``alpha=0`` gives the paper's "OPPO-a" ablation: the encoder gets no preference
     gradient, while ``z*`` is still learned by its own optimiser.
