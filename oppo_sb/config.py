@@ -23,10 +23,11 @@ class OPPOConfig:
     of each (``benchmarks/RESULTS.md`` table e, ``benchmarks/RESULTS-xeon.md``; elsewhere
     level, except walker2d-medium, where 0.5 led at 2,000 steps). At 10,000 steps on
     walker2d-medium, three seeds each, 0.05, 0.1 and 0.5 are not told apart (the seed
-    spreads of ``RESULTS-xeon.md``'s table e overlap, 0.5 highest on the mean); the
-    30,000-step comparison on hopper-medium-replay has three seeds of 0.5 and 0.1 and two of
-    0.05 so far (``benchmarks/RESULTS-epyc3.md`` table e: 0.5 and 0.1 level on the mean,
-    0.05 below them, the spreads overlapping), so 0.1 stays.
+    spreads of ``RESULTS-xeon.md``'s table e overlap, 0.5 highest on the mean), nor, at
+    30,000 steps on hopper-medium-replay, three seeds each, are they (``cpu`` preset, Zen 3
+    / Zen 4 EPYC, ``benchmarks/RESULTS-epyc3.md`` table e: 0.05 17.3 +- 3.4, 0.1
+    18.3 +- 4.0, 0.5 18.6 +- 3.8). With no measured winner, 0.1 stays: level with the
+    appendix's 0.5 on the mean at the long budget and ahead of it at 2,000 steps.
     The code's ``z_dim=8`` did not beat 16.
     Setting ``alpha=0`` gives the paper's "OPPO-a" ablation: the encoder gets no preference
     gradient, while ``z*`` is still learned by its own optimiser.
