@@ -267,21 +267,12 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str,
     used = [r for r in rows if "context_use" in r and r["method"] in ("oppo", "oppo-a")]
     if used:
         keys = sorted({(r["dataset"], r["method"], r["labels"], r["variant"]) for r in used})
-        def error(group: list[dict[str, Any]], figure: str) -> str:
-            """The seeds' mean; over the seeds that measured it, counted, where only some did
-            (rows made before the figure existed lack it)."""
-            have = [r["context_use"][figure] for r in group if figure in r["context_use"]]
-            if not have:
-                return "-"
-            return f"{np.mean(have):.4f}" + (f" (n={len(have)})" if len(have) < len(group)
-                                             else "")
-
         block("(f) Does the policy read its context? Action error on 1000 dataset windows",
               ["dataset", "method", "labels", "variant", "own z", "same-episode z",
                "shuffled z", "deployed z*", "action variance", "seeds"],
               [[d, NAMES[m], str(n), v or "-",
-                *(error(group, f) for f in ("own", "episode", "shuffled", "deployed",
-                                            "action_variance")),
+                *(context_mean(group, f) for f in ("own", "episode", "shuffled", "deployed",
+                                                   "action_variance")),
                 str(len(group))]
                for d, m, n, v in keys
                for group in [select(used, dataset=d, method=m, labels=n, variant=v)]],
@@ -359,6 +350,16 @@ def curve_halves(row: dict[str, Any]) -> str:
     if not first or not second:
         return "-"
     return f"{sum(first) / len(first):.1f} / {sum(second) / len(second):.1f}"
+
+
+def context_mean(group: Sequence[dict[str, Any]], figure: str) -> str:
+    """A ``context_use`` figure's mean over the seeds of ``group`` (rows that carry
+    ``context_use``); over the seeds that measured it, counted, where only some did (rows made
+    before the figure existed lack it), and - where none did."""
+    have = [r["context_use"][figure] for r in group if figure in r["context_use"]]
+    if not have:
+        return "-"
+    return f"{np.mean(have):.4f}" + (f" (n={len(have)})" if len(have) < len(group) else "")
 
 
 def context_drift(row: dict[str, Any]) -> str:
@@ -698,12 +699,10 @@ def _standing(source: str, d: str, here: list[dict[str, Any]]) -> dict[str, Any]
     mine = [r for r in oppo if (r["steps"], r["preset"]) == (steps, preset)]
     own = float(np.mean([r["context_use"]["own"] for r in mine]))
     shuffled = float(np.mean([r["context_use"]["shuffled"] for r in mine]))
-    episode = [r["context_use"]["episode"] for r in mine if "episode" in r["context_use"]]
     low = select(here, method="oppo@z_low")
     return {"source": source, "dataset": d, "steps": steps, "preset": preset,
             "lower": 1 - own / shuffled, "own": own, "shuffled": shuffled,
-            "episode": float(np.mean(episode)) if episode else None,
-            "episode_seeds": len(episode), "seeds": len(mine),
+            "episode": context_mean(mine, "episode"),
             "z_low": verdict(mine, low) if low else "-",
             "rpsi": verdict(mine, select(here, method="iql+rpsi")),
             "cells": f"{cell(mine)} against {cell(select(here, method='iql+rpsi'))}"}
@@ -713,11 +712,9 @@ ERRORS_HEADER = "own / same-episode / shuffled z error"
 
 
 def _errors(a: dict[str, Any]) -> str:
-    """One aim row's table-f errors: own, same episode (over the seeds that measured it),
-    shuffled, and how much lower own is than shuffled."""
-    episode = "-" if a["episode"] is None else f"{a['episode']:.4f}" + (
-        f" (n={a['episode_seeds']})" if a["episode_seeds"] < a["seeds"] else "")
-    return f"{a['own']:.4f} / {episode} / {a['shuffled']:.4f} ({a['lower']:.0%} lower)"
+    """One aim row's table-f errors: own, same episode (:func:`context_mean`), shuffled, and
+    how much lower own is than shuffled."""
+    return f"{a['own']:.4f} / {a['episode']} / {a['shuffled']:.4f} ({a['lower']:.0%} lower)"
 
 
 def aim_section(results: dict[str, list[dict[str, Any]]]) -> list[str]:

@@ -490,7 +490,7 @@ class OPPO:
                          steps_per_second: float) -> None:
         if val_prefs is not None:
             # Ties order nothing: scored are the first decided pairs; nothing without one.
-            rows = np.flatnonzero(val_prefs["y"] != 0.5)[:HELD_OUT_EVAL_PAIRS]
+            rows = np.flatnonzero(val_prefs.decided)[:HELD_OUT_EVAL_PAIRS]
             if rows.size:
                 z_pos, z_neg, weight = self._embedded_pairs(data, val_prefs, rows)
                 self.logger.record("eval/pref_accuracy_heldout", float(

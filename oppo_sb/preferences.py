@@ -148,9 +148,14 @@ class PreferenceSet:
                                            f"{ep_len[row]} steps")
 
     @property
+    def decided(self) -> np.ndarray:
+        """Rows that prefer one segment (y != 0.5); a tie orders nothing."""
+        return self.pairs["y"] != 0.5
+
+    @property
     def all_ties(self) -> bool:
         """Whether every pair is a tie (y = 0.5): nothing in the set prefers anything."""
-        return bool((self.pairs["y"] == 0.5).all())
+        return not self.decided.any()
 
     def require_preferences(self) -> None:
         """Refuse a set of ties only (:attr:`all_ties`)."""
