@@ -954,11 +954,10 @@ def command_deploy(args: argparse.Namespace) -> None:
     print(f"{len(unscored)} runs scored on fresh pairs", flush=True)
 
     # Runs from before the same-episode figure: measured again on their saved final model.
-    measured = {RunSpec.of({**r, "method": r["of"]}).key for r in rows
-                if r["method"] == "context"}
     unmeasured = [run for r in rows if r["method"] in ("oppo", "oppo-a")
                   and "context_use" in r and "episode" not in r["context_use"]
-                  and (run := RunSpec.of(r)).key not in measured and saved(run)]
+                  and "context" not in present.get((run := RunSpec.of(r)).key, set())
+                  and saved(run)]
     for run in unmeasured:
         made = dataclasses.replace(run, command=invocation(),
                                    date=datetime.date.today().isoformat())
