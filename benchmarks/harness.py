@@ -176,8 +176,10 @@ class RunSpec:
 
     @property
     def key(self) -> tuple[Any, ...]:
-        return (self.method, self.dataset, self.seed, self.steps, self.labels, self.variant,
-                self.preset, self.segment_len, self.teacher_horizon)
+        """What names the run (the key its results rows are found by)."""
+        from tables import run_of  # benchmarks/tables.py
+
+        return run_of(vars(self), self.method)
 
     def label_tag(self, seed: bool = True) -> str:
         """The labels' part of file names and dataset ids: count, seed (unless ``seed`` is

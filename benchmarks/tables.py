@@ -597,10 +597,11 @@ def reproduce(rows: Sequence[dict[str, Any]], results: str = "") -> str:
 
 def run_of(row: dict[str, Any], method: str) -> tuple[Any, ...]:
     """What names a run: ``method`` (the row's own, or ``of`` in a row measured after the
-    run) and the fields the harness keys runs by, older rows' defaults filled in."""
-    return (method, *(row.get(f) for f in ("dataset", "seed", "steps", "labels", "variant",
-                                           "preset")),
-            row.get("segment_len", 20), teacher(row))
+    run) and the fields the harness keys runs by, older rows' defaults filled in. The one
+    definition of a run's identity: the harness's ``RunSpec.key`` is this of the spec."""
+    return (method, *(row.get(f) for f in ("dataset", "seed", "steps", "labels")),
+            row.get("variant", ""), row.get("preset", "cpu"), row.get("segment_len", 20),
+            teacher(row))
 
 
 def with_later_measurements(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
