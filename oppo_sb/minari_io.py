@@ -3,6 +3,7 @@ scores, writing and new-id checks. Nothing else in oppo-sb calls Minari."""
 
 from __future__ import annotations
 
+import difflib
 import logging
 import os
 import re
@@ -85,9 +86,12 @@ def resolve_dataset_id(spec: str) -> str:
     if _ID_RE.match(text):
         return text
     if _ALIAS_RE.match(text) and "-v" not in text:
-        raise OPPOError(f"unknown dataset alias {text!r}; aliases are <task>-<kind> with task "
-                        f"in {', '.join(TASKS)} and kind in {', '.join(DATASET_KINDS)}, or give a "
-                        "full Minari id such as mujoco/hopper/medium-v0")
+        aliases = [f"{task}-{kind}" for task in TASKS for kind in DATASET_KINDS]
+        near = difflib.get_close_matches(text, aliases, n=1)
+        guess = f" (did you mean {near[0]!r}?)" if near else ""
+        raise OPPOError(f"unknown dataset alias {text!r}{guess}; aliases are <task>-<kind> with "
+                        f"task in {', '.join(TASKS)} and kind in {', '.join(DATASET_KINDS)}, or "
+                        "give a full Minari id such as mujoco/hopper/medium-v0")
     raise OPPOError(f"malformed dataset id {text!r}; Minari ids look like "
                     "namespace/name-v0 (e.g. mujoco/hopper/medium-v0)")
 

@@ -37,6 +37,8 @@ def test_missing_preference_path(model, dataset, tmp_path):
 def test_unknown_dataset_alias(model, prefs):
     with pytest.raises(OPPOError, match="unknown dataset alias 'hopper-mediocre'"):
         model.learn("minari:hopper-mediocre", prefs, total_steps=1)
+    with pytest.raises(OPPOError, match="'hopper-mediun' \\(did you mean 'hopper-medium'\\?\\)"):
+        model.learn("minari:hopper-mediun", prefs, total_steps=1)
 
 
 def test_sb3_style_learn_without_data_names_what_is_missing(model, dataset):
