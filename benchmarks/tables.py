@@ -230,16 +230,17 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str,
     used = [r for r in rows if r["method"] in {"oppo" + c for c in extremes}]
     extreme_keys = sorted({(r["dataset"], r["labels"], r["variant"]) for r in used
                            if r["method"] != "oppo" and r["method"].startswith("oppo@z_")})
-    block("(b) The policy under z*, z_high and z_low: the best and worst segment, and the best "
-          "and worst trajectory",
-          ["dataset", "labels", "variant", "z*", "z_high (segment)", "z_low (segment)",
-           "z_high (trajectory)", "z_low (trajectory)"],
-          [[d, str(n), v or "-", *(cell(select(used, dataset=d, labels=n, variant=v,
-                                                method="oppo" + c)) for c in extremes)]
-           for d, n, v in extreme_keys] or [["-"] * 8],
-          [r for r in used if (r["dataset"], r["labels"], r["variant"]) in extreme_keys],
-          "Segments are K steps (the policy's context length); a trajectory is a whole "
-          "episode, read by the encoder in one pass (the paper's z_high / z_low).")
+    if extreme_keys:  # a budget without an OPPO run (a baseline at 1e5 steps) has none
+        block("(b) The policy under z*, z_high and z_low: the best and worst segment, and the "
+              "best and worst trajectory",
+              ["dataset", "labels", "variant", "z*", "z_high (segment)", "z_low (segment)",
+               "z_high (trajectory)", "z_low (trajectory)"],
+              [[d, str(n), v or "-", *(cell(select(used, dataset=d, labels=n, variant=v,
+                                                    method="oppo" + c)) for c in extremes)]
+               for d, n, v in extreme_keys],
+              [r for r in used if (r["dataset"], r["labels"], r["variant"]) in extreme_keys],
+              "Segments are K steps (the policy's context length); a trajectory is a whole "
+              "episode, read by the encoder in one pass (the paper's z_high / z_low).")
     used = [r for r in base if r["method"] in ("oppo", "oppo-a")]
     # (c) to (e) compare within a budget: where it has no OPPO-a row, one label count or no
     # variant, there is nothing to compare and the table is left out.

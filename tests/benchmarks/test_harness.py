@@ -165,12 +165,14 @@ def test_each_table_reads_the_notes_named_after_it(tmp_path):
 
 
 def test_a_budget_without_ablations_leaves_their_tables_out(tmp_path):
-    longer = [{**_row(m, 0, 40.0), "steps": 10_000} for m in ("oppo", "iql+r", "dt+r")]
+    longer = [{**_row(m, 0, 40.0), "steps": 10_000}
+              for m in ("oppo", "oppo@z_high", "iql+r", "dt+r")]
     out = tmp_path / "RESULTS.md"
     tables.write_tables([_row("oppo", 0, 50.0), _row("oppo-a", 0, 30.0),
                          _row("oppo", 0, 20.0, labels=500), *longer], out)
     short, long = out.read_text().split("## Budget: 10000")
     assert "(c)" in short and "(d)" in short and "(e)" not in short  # no variant run
+    assert "(b)" not in short  # no run measured z_high or z_low there
     assert "(a)" in long and "(b)" in long
     for title in ("(c)", "(d)", "(e)"):
         assert title not in long
