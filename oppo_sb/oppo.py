@@ -921,9 +921,13 @@ def _episode_starts(episode_start: Any, n_envs: int) -> np.ndarray:
     if episode_start is None:
         return np.zeros(n_envs, dtype=bool)
     try:
-        starts = np.asarray(episode_start, dtype=bool).reshape(-1)
-    except (TypeError, ValueError):
-        starts = np.zeros(0, dtype=bool)
+        raw = np.asarray(episode_start)
+    except (TypeError, ValueError):  # ragged lists
+        raw = np.asarray(None)
+    if raw.dtype.kind not in "biuf" or (raw.dtype.kind == "f" and np.isnan(raw).any()):
+        raise OPPOError(f"episode_start must be flags (bools or 0/1 numbers, as SB3 passes "
+                        f"dones), one per env or one for all; got {episode_start!r:.60}")
+    starts = raw.astype(bool).reshape(-1)
     if starts.size == 1:
         return np.full(n_envs, bool(starts[0]))
     if starts.size != n_envs:

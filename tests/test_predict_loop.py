@@ -132,6 +132,11 @@ def test_a_state_loop_begun_with_state_none_keeps_the_plain_history(trained):
 def test_episode_start_of_the_wrong_length_is_rejected(trained):
     with pytest.raises(OPPOError, match="episode_start has 3 entries for a batch of 2"):
         trained.predict(np.zeros((2, 2), np.float32), episode_start=np.ones(3, bool))
+    for flags in ("yes", [np.nan, 1.0], [[1], [0, 1]]):
+        with pytest.raises(OPPOError, match="episode_start must be flags"):
+            trained.predict(np.zeros((2, 2), np.float32), episode_start=flags)
+    # what SB3's loops pass: bools, or dones as floats
+    trained.predict(np.zeros((2, 2), np.float32), episode_start=np.array([1.0, 0.0], np.float32))
 
 
 def test_a_rejected_observation_leaves_the_plain_history_as_it_was(trained):
