@@ -230,7 +230,7 @@ def budget_section(rows: list[dict[str, Any]], steps: int, preset: str,
     used = [r for r in rows if r["method"] in {"oppo" + c for c in extremes}]
     extreme_keys = sorted({(r["dataset"], r["labels"], r["variant"]) for r in used
                            if r["method"] != "oppo" and r["method"].startswith("oppo@z_")})
-    if extreme_keys:  # a budget without an OPPO run (a baseline at 1e5 steps) has none
+    if extreme_keys:  # none where no run measured z_high / z_low (a baseline alone, ...)
         block("(b) The policy under z*, z_high and z_low: the best and worst segment, and the "
               "best and worst trajectory",
               ["dataset", "labels", "variant", "z*", "z_high (segment)", "z_low (segment)",

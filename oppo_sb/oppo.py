@@ -922,9 +922,10 @@ def _episode_starts(episode_start: Any, n_envs: int) -> np.ndarray:
         return np.zeros(n_envs, dtype=bool)
     try:
         raw = np.asarray(episode_start)
-    except (TypeError, ValueError):  # ragged lists
-        raw = np.asarray(None)
-    if raw.dtype.kind not in "biuf" or (raw.dtype.kind == "f" and np.isnan(raw).any()):
+        flags = raw.dtype.kind in "biuf" and not (raw.dtype.kind == "f" and np.isnan(raw).any())
+    except (TypeError, ValueError):  # a ragged list
+        flags = False
+    if not flags:
         raise OPPOError(f"episode_start must be flags (bools or 0/1 numbers, as SB3 passes "
                         f"dones), one per env or one for all; got {episode_start!r:.60}")
     starts = raw.astype(bool).reshape(-1)
