@@ -172,7 +172,9 @@ class RunSpec:
 
     @property
     def teacher_horizon(self) -> int:
-        return self.horizon or self.segment_len
+        from tables import teacher  # benchmarks/tables.py
+
+        return teacher(vars(self))
 
     @property
     def key(self) -> tuple[Any, ...]:
