@@ -375,11 +375,17 @@ def _read_csv(data: bytes) -> dict[str, np.ndarray]:
 def _read_npz(data: bytes) -> dict[str, np.ndarray]:
     if not data.startswith(b"PK"):
         raise OPPOError("pairs.npz is not a readable .npz archive; write it with numpy.savez")
+    name = ""
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as npz:
-            return {k: npz[k] for k in npz.files}
-    except ValueError as exc:
-        raise OPPOError(f"pairs.npz cannot be read without pickle ({exc})") from None
+            columns = {}
+            for name in npz.files:
+                columns[name] = npz[name]
+            return columns
+    except ValueError:  # numpy's refusal of an object array without pickle
+        raise OPPOError(f"pairs.npz column {name!r} holds Python objects, which are not read "
+                        "without pickle; save it as numbers or fixed-width strings "
+                        "(numpy.asarray(column, dtype=str))") from None
     except (zipfile.BadZipFile, zlib.error, EOFError, OSError) as exc:
         raise OPPOError(f"pairs.npz is not a readable .npz archive ({type(exc).__name__}); "
                         "write it with numpy.savez") from None

@@ -30,8 +30,17 @@ def test_metadata_follows_the_format(prefs, dataset, tmp_path):
 def test_reads_npz_pairs_without_pickle(prefs, dataset, tmp_path):
     prefs.save(tmp_path / "p")
     (tmp_path / "p" / "pairs.csv").unlink()
-    np.savez(tmp_path / "p" / "pairs.npz", **{k: v for k, v in prefs.pairs.items()})
-    assert np.array_equal(PreferenceSet.load(tmp_path / "p")["y"], prefs["y"])
+    annotators = ["ann-a", "b"] * (len(prefs["y"]) // 2)
+    np.savez(tmp_path / "p" / "pairs.npz", **prefs.pairs,
+             annotator_id=np.asarray(annotators, dtype=str))
+    loaded = PreferenceSet.load(tmp_path / "p")
+    assert np.array_equal(loaded["y"], prefs["y"])
+    assert loaded["annotator_id"].tolist() == annotators
+    # pandas' string columns come out of .to_numpy() as Python objects: the column is named
+    np.savez(tmp_path / "p" / "pairs.npz", **prefs.pairs,
+             annotator_id=np.asarray(annotators, dtype=object))
+    with pytest.raises(OPPOError, match="column 'annotator_id' holds Python objects.*dtype=str"):
+        PreferenceSet.load(tmp_path / "p")
 
 
 def test_scripted_labels_follow_true_returns(dataset):
