@@ -316,9 +316,11 @@ def _check_metadata(meta: dict[str, Any]) -> None:
     if meta.get("version") != FORMAT_VERSION:
         raise OPPOError(f"oppo-prefs version {meta.get('version')!r} is not supported (this "
                         f"oppo-sb reads version {FORMAT_VERSION}); upgrade oppo-sb")
-    if meta.get("source") not in ("scripted", "human"):
-        raise OPPOError(f"metadata source must be 'scripted' or 'human', not "
-                        f"{meta.get('source')!r}")
+    if "source" not in meta:
+        raise OPPOError('metadata.json lacks "source": add "source": "human" (or "scripted" '
+                        "for labels computed from rewards)")
+    if meta["source"] not in ("scripted", "human"):
+        raise OPPOError(f"metadata source must be 'scripted' or 'human', not {meta['source']!r}")
     if not isinstance(meta.get("dataset_id"), str | None):
         raise OPPOError(f"metadata dataset_id must be a Minari id string, not "
                         f"{meta['dataset_id']!r}")

@@ -143,6 +143,15 @@ def test_unknown_format_version_is_rejected(prefs, tmp_path):
         PreferenceSet.load(tmp_path / "p")
 
 
+def test_a_hand_written_metadata_without_source_names_the_field(prefs, tmp_path):
+    prefs.save(tmp_path / "p")
+    meta = json.loads((tmp_path / "p" / "metadata.json").read_text())
+    del meta["source"]
+    (tmp_path / "p" / "metadata.json").write_text(json.dumps(meta))
+    with pytest.raises(OPPOError, match='lacks "source": add "source": "human"'):
+        PreferenceSet.load(tmp_path / "p")
+
+
 def test_save_leaves_no_partial_folder(prefs, tmp_path, disk_full):
     import oppo_sb.preferences as module
 
