@@ -323,12 +323,18 @@ def train(
                                                                     ["csv", "tensorboard"]))
     console.print(f"Saved {with_zip_suffix(output)} ({model.num_timesteps} gradient steps).")
     _report_ordering(model, data, prefs)
-    if env_id is None or data.rewards is None or eval_episodes == 0:
+    if eval_episodes == 0:
+        return
+    if env_id is None:
+        console.print("Not evaluated: the dataset records no environment to rebuild; pass "
+                      "--eval-env with a Gymnasium id to evaluate.", highlight=False)
         return
     mean, std = _evaluate(model, env_id, eval_episodes, seed)
-    returns = data.episode_returns()
     refs = data.ref_scores
     console.print(_score_line("policy under z*", mean, std, refs), highlight=False)
+    if data.rewards is None:
+        return
+    returns = data.episode_returns()
     for label, value in (("dataset best", returns.max()), ("dataset mean", returns.mean()),
                          ("dataset worst", returns.min())):
         console.print(_score_line(label, float(value), None, refs), highlight=False)

@@ -101,6 +101,27 @@ def test_train_without_preferences_says_it_is_scripted(tmp_path):
     assert "SCRIPTED PREFERENCES" in out.output and "dataset mean" in out.output
 
 
+def test_a_dataset_without_an_environment_trains_and_says_why_it_is_not_evaluated(store):
+    import gymnasium as gym
+
+    from oppo_sb.envs.toy import behaviour_episodes
+    from oppo_sb.minari_io import write_minari
+
+    ep = behaviour_episodes(8, seed=2)
+    box = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
+    write_minari("oppo-sb/pointgoal/noenv-v0", ep["observations"], ep["actions"],
+                 ep["rewards"], env=None, spaces=(box, gym.spaces.Box(-1, 1, (2,), np.float32)))
+    out = invoke("train", "-d", "minari:oppo-sb/pointgoal/noenv-v0", "--steps", "2",
+                 "--queries", "20", "-o", store / "m.zip", *TINY)
+    assert out.exit_code == 0, out.output
+    assert "Not evaluated: the dataset records no environment" in " ".join(out.output.split())
+    evaluated = invoke("train", "-d", "minari:oppo-sb/pointgoal/noenv-v0", "--steps", "2",
+                       "--queries", "20", "-o", store / "m.zip", "--eval-env",
+                       "oppo_sb/PointGoal-v0", "--eval-episodes", "1", *TINY)
+    assert evaluated.exit_code == 0, evaluated.output
+    assert "policy under z*" in evaluated.output and "dataset best" in evaluated.output
+
+
 def test_yaml_config_and_options(tmp_path):
     (tmp_path / "c.yaml").write_text("z_dim: 6\nalpha: 0.0\n")
     out = invoke("train", "--steps", "3", "-o", tmp_path / "m.zip", "--config",
