@@ -197,9 +197,7 @@ class OPPO:
                             f"{type(config).__name__}")
         self.config = (config or OPPOConfig()).replace(**overrides) if overrides \
             else (config or OPPOConfig())
-        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int | np.integer)
-                                 or not 0 <= seed < 2**32):
-            raise OPPOError(f"seed must be an integer in [0, 2**32), got {seed!r}")
+        _check_seed(seed)
         self.seed = int(np.random.default_rng().integers(2**31)) if seed is None else int(seed)
         self.device = resolve_device(device)
         self.precision = resolve_precision(precision, self.device)
@@ -279,6 +277,19 @@ class OPPO:
 
     def get_vec_normalize_env(self) -> None:
         return None
+
+    def set_random_seed(self, seed: int | None = None) -> None:
+        """Restart the training streams (window and pair sampling, dropout) and the action
+        space's sampling from ``seed``, as SB3's: the same seed and data, then the same
+        ``learn``. None changes nothing. Weights are not re-initialised; global RNGs are
+        left alone (OPPO draws from its own)."""
+        if seed is None:
+            return
+        _check_seed(seed)
+        self.seed = int(seed)
+        self._rng = np.random.default_rng(self.seed)
+        self._torch_rng = torch.Generator().manual_seed(self.seed).get_state()
+        self.action_space.seed(self.seed)
 
     @property
     def logger(self) -> Logger:
@@ -962,6 +973,12 @@ def _optimizer_state(prefix: str, optimizer: torch.optim.Optimizer,
 
 def _strip(prefix: str, tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
+
+
+def _check_seed(seed: Any) -> None:
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int | np.integer)
+                             or not 0 <= seed < 2**32):
+        raise OPPOError(f"seed must be an integer in [0, 2**32), got {seed!r}")
 
 
 def _as_vec_env(env: Any) -> VecEnv:

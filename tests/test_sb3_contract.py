@@ -186,6 +186,25 @@ def test_get_and_set_parameters_move_a_trained_model_into_another(trained, env, 
     assert "\n" not in str(info.value)
 
 
+def test_set_random_seed_restarts_training_from_the_seed_as_sb3s(trained, env, dataset, prefs,
+                                                                 tmp_path):
+    path = trained.save(tmp_path / "m.zip")
+
+    def z_star_after(seed: int) -> torch.Tensor:
+        model = OPPO.load(path, env=env)
+        model.set_random_seed(seed)
+        model.learn(dataset, prefs, total_steps=3, reset_num_timesteps=False, log_interval=0)
+        return model.z_star.detach().clone()
+
+    assert torch.equal(z_star_after(5), z_star_after(5))
+    assert not torch.equal(z_star_after(5), z_star_after(6))
+    model = OPPO.load(path)
+    model.set_random_seed(5)
+    assert model.seed == 5
+    with pytest.raises(OPPOError, match="seed must be an integer"):
+        model.set_random_seed(-1)
+
+
 def test_total_timesteps_is_taken_as_sb3_spells_it(model, dataset, prefs):
     model.learn(dataset, prefs, total_timesteps=7, log_interval=0)
     assert model.num_timesteps == 7
