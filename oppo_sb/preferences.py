@@ -23,6 +23,7 @@ import numpy as np
 from oppo_sb.config import OPPOConfig
 from oppo_sb.data import Batch, TrajectoryDataset
 from oppo_sb.errors import OPPOError
+from oppo_sb.minari_io import as_trajectory_dataset
 from oppo_sb.save_util import atomic_folder, atomic_zip, check_output, read_json
 
 FORMAT_NAME = "oppo-prefs"
@@ -83,15 +84,17 @@ class PreferenceSet:
 
     @classmethod
     def create(cls, episode_id_i: Any, start_i: Any, episode_id_j: Any, start_j: Any,
-               length: Any, y: Any, dataset: TrajectoryDataset, source: str = "human",
+               length: Any, y: Any, dataset: Any, source: str = "human",
                teacher: dict[str, Any] | None = None, **optional: Any) -> PreferenceSet:
-        """Build a set for ``dataset`` from columns, filling in the metadata."""
+        """Build a set for ``dataset`` (MinariDataset, Minari id or TrajectoryDataset) from
+        columns, filling in the metadata."""
         pairs = {"episode_id_i": np.asarray(episode_id_i), "start_i": np.asarray(start_i),
                  "episode_id_j": np.asarray(episode_id_j), "start_j": np.asarray(start_j),
                  "length": np.broadcast_to(np.asarray(length), np.shape(y)).copy(),
-                 "y": np.asarray(y, dtype=np.float64)}
+                 "y": _labels(y)}
         pairs.update({k: np.asarray(v) for k, v in optional.items()})
-        return cls(pairs, dataset_metadata(dataset, source, teacher or {}))
+        return cls(pairs, dataset_metadata(as_trajectory_dataset(dataset), source,
+                                           teacher or {}))
 
     # ----------------------------------------------------------------------------- checks
     def _check_rows(self) -> None:
@@ -114,8 +117,10 @@ class PreferenceSet:
         values = ", ".join(f"{c}={self.pairs[c][row]}" for c in COLUMNS)
         return OPPOError(f"preference row {row} (0-based): {message} ({values})")
 
-    def validate(self, dataset: TrajectoryDataset) -> None:
-        """Check that every row points inside ``dataset`` and that the set was made for it."""
+    def validate(self, dataset: Any) -> None:
+        """Check that every row points inside ``dataset`` (MinariDataset, Minari id or
+        TrajectoryDataset) and that the set was made for it."""
+        dataset = as_trajectory_dataset(dataset)
         if len(self) == 0:
             raise OPPOError("the preference set is empty; label at least one pair "
                             "(e.g. with 'oppo-sb label')")
@@ -204,9 +209,10 @@ class PreferenceSet:
     def subset(self, rows: np.ndarray) -> PreferenceSet:
         return PreferenceSet({k: v[rows] for k, v in self.pairs.items()}, dict(self.metadata))
 
-    def within(self, dataset: TrajectoryDataset) -> PreferenceSet:
+    def within(self, dataset: Any) -> PreferenceSet:
         """The pairs whose two episodes are both in ``dataset``: the labels of one part of a
         Minari dataset (``split_dataset``, ``filter_episodes``) made on the whole of it."""
+        dataset = as_trajectory_dataset(dataset)
         inside = np.ones(len(self), bool)
         for side in ("i", "j"):
             inside &= dataset.lookup(self.pairs[f"episode_id_{side}"])[1]
@@ -301,6 +307,14 @@ def _read_set_files(source: Path) -> dict[str, bytes]:
     except (zlib.error, EOFError, OSError) as exc:
         raise OPPOError(f"{source} is corrupt or truncated ({type(exc).__name__}); re-create "
                         "or re-download it") from None
+
+
+def _labels(y: Any) -> np.ndarray:
+    try:
+        return np.asarray(y, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise OPPOError("y must be numbers in [0, 1], P(segment j preferred); got "
+                        f"{str(y)[:60]}") from None
 
 
 def dataset_metadata(dataset: TrajectoryDataset, source: str,
@@ -406,11 +420,12 @@ def _read_parquet(data: bytes) -> dict[str, np.ndarray]:
     return {name: table.column(name).to_numpy() for name in table.column_names}
 
 
-def scripted_preferences(dataset: TrajectoryDataset, num_queries: int = 500,
+def scripted_preferences(dataset: Any, num_queries: int = 500,
                          segment_len: int | None = None, tie_threshold: float = 0.0,
                          mistake_rate: float = 0.0, gamma: float = 1.0,
                          seed: int = 0, horizon: int | None = None) -> PreferenceSet:
-    """Label ``num_queries`` random segment pairs by their true (discounted) return.
+    """Label ``num_queries`` random segment pairs of ``dataset`` (MinariDataset, Minari id
+    or TrajectoryDataset) by their true (discounted) return.
 
     :param segment_len: steps per segment (default: OPPOConfig's context_len K, as ``train``
         uses); episodes shorter than this are never sampled
@@ -438,6 +453,7 @@ def scripted_preferences(dataset: TrajectoryDataset, num_queries: int = 500,
     horizon = segment_len if horizon is None else horizon
     if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or horizon < 1:
         raise OPPOError(f"horizon must be a positive number of steps, got {horizon!r}")
+    dataset = as_trajectory_dataset(dataset)
     if dataset.rewards is None:
         raise OPPOError("the scripted teacher needs a dataset with rewards")
     if not 1 <= num_queries <= MAX_QUERIES:

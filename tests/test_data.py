@@ -1,3 +1,5 @@
+import contextlib
+
 import numpy as np
 import pytest
 
@@ -137,6 +139,31 @@ def test_labels_of_a_whole_minari_dataset_serve_its_filtered_and_split_parts(min
         assert 0 < len(inside) == sum(expected) < len(prefs)
         # labels made on a part record the whole dataset, so they serve it too
         scripted_preferences(part, num_queries=20, segment_len=5, seed=1).validate(whole)
+        # the preference API takes the Minari objects themselves, as learn does
+        assert len(prefs.within(part_minari)) == len(inside)
+        scripted_preferences(part_minari, num_queries=20, segment_len=5, seed=1).validate(
+            whole_minari)
+
+
+def test_preference_sets_are_made_and_checked_on_a_minari_dataset(minari_store):
+    import minari
+
+    from oppo_sb import PreferenceSet
+
+    ep = behaviour_episodes(6, seed=5)
+    write_minari("oppo-sb/pointgoal/direct-v0", ep["observations"], ep["actions"],
+                 ep["rewards"], env="oppo_sb/PointGoal-v0")
+    data = minari.load_dataset("oppo-sb/pointgoal/direct-v0")
+    ids = [e.id for e in data.iterate_episodes()]
+    prefs = PreferenceSet.create(ids[:3], [0, 1, 2], ids[3:], [0, 0, 0], 5, [1, 0, 0.5],
+                                 dataset=data)
+    assert prefs.metadata["dataset_id"] == "oppo-sb/pointgoal/direct-v0"
+    assert prefs.metadata["dataset_total_steps"] == sum(len(a) for a in ep["actions"])
+    prefs.validate(data)
+    prefs.validate("minari:oppo-sb/pointgoal/direct-v0")
+    with pytest.raises(OPPOError, match=r"y must be numbers in \[0, 1\]"):
+        PreferenceSet.create(ids[:3], [0, 1, 2], ids[3:], [0, 0, 0], 5, ["j", "i", "="],
+                             dataset=data)
 
 
 def test_missing_dataset_offline_names_the_local_build(minari_store, monkeypatch):
@@ -224,6 +251,8 @@ def test_a_failed_download_says_why(minari_store, monkeypatch, caplog, failure, 
 
     import minari
 
+    with contextlib.suppress(ImportError):  # importing it sets its logger's level, as in
+        import huggingface_hub.utils.logging  # noqa: F401  (load_minari, so run alone too)
     client = logging.getLogger("huggingface_hub")
     level = client.level
 
