@@ -65,6 +65,22 @@ def test_vec_env_plain_loop_with_dones_matches_evaluate_policy(trained):
     assert np.allclose(sorted(returns[:4]), sorted(expected), atol=1e-4)
 
 
+def test_gymnasium_vector_env_with_same_step_autoreset_acts_as_one_env(trained):
+    """README: gym.make_vec with SAME_STEP autoreset and episode_start = the last dones."""
+    expected, _ = _episodes(trained, 3, 3, "state")
+    venv = gym.make_vec("oppo_sb/PointGoal-v0", num_envs=2, vectorization_mode="sync",
+                        vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP})
+    obs, _ = venv.reset(seed=[3, 4])
+    starts, actions = np.ones(2, bool), []
+    trained.reset()
+    while len(actions) < len(expected):  # env 0 plays the same 3 episodes as one env would
+        action, _ = trained.predict(obs, episode_start=starts)
+        actions.append(action[0])
+        obs, _, terminated, truncated, _ = venv.step(action)
+        starts = terminated | truncated
+    np.testing.assert_allclose(np.stack(actions), expected, atol=1e-6)
+
+
 def test_a_change_of_batch_size_starts_a_new_history(trained):
     obs = np.full((2, 2), 0.3, np.float32)
     for _ in range(3):
