@@ -825,7 +825,8 @@ def _numbers(n: int) -> str:
 @friendly
 def inspect_model(
     model_path: Path = typer.Argument(..., help="A model file written by train."),
-    dataset: str = typer.Option(None, help="Dataset to embed (default: the training one)."),
+    dataset: str = typer.Option(None, "--dataset", "-d",
+                                help="Dataset to embed (default: the training one)."),
     segments: int = typer.Option(1000, help="Dataset windows to embed."),
     plot: Path = typer.Option(None, help="Save a PCA picture of the embeddings here (PNG)."),
     seed: int = typer.Option(0, help="Seed of the window sampling."),
@@ -857,6 +858,8 @@ def inspect_model(
     from oppo_sb.analysis import context_use, plot_z_space, z_space
 
     data = _dataset(spec)
+    # another dataset's steps would fail deep in the encoder
+    model._check_dataset(data, "inspect the model on a dataset of its task (--dataset)")
     space = z_space(model, data, segments, seed)
     q = np.quantile(space.distance, [0, 0.25, 0.5, 0.75, 1])
     stats = Table("min", "25%", "median", "75%", "max", "z* percentile",

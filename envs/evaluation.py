@@ -7,6 +7,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from oppo_sb.errors import OPPOError
+
 
 def make_vec_env(env_id: str, n_envs: int) -> Any:
     """``n_envs`` Monitor-wrapped copies of ``env_id`` in a DummyVecEnv (a clear one-line
@@ -33,6 +35,12 @@ def evaluate_episodes(model: Any, env_id: str, episodes: int, seed: int, n_envs:
     from stable_baselines3.common.evaluation import evaluate_policy
 
     venv = make_vec_env(env_id, min(episodes, n_envs))
+    own = getattr(model, "action_space", None)
+    if own is not None and (type(venv.action_space) is not type(own)
+                            or venv.action_space.shape != own.shape):
+        venv.close()
+        raise OPPOError(f"{env_id} takes actions {venv.action_space}, the model gives "
+                        f"{own}; evaluate on the environment the model was trained for")
     venv.seed(seed)
     successes: list[bool] = []
 

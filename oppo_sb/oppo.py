@@ -382,19 +382,20 @@ class OPPO:
             raise OPPOError(f"preference segments of {longest_segment} steps exceed "
                             f"max_segment_len={self.config.max_segment_len}; raise it")
 
-    def _check_dataset(self, data: TrajectoryDataset) -> None:
+    def _check_dataset(self, data: TrajectoryDataset,
+                       fix: str = "build the model from the dataset's spaces") -> None:
         if data.obs_dim != self.observation_space.shape[0] \
                 or data.act_dim != self.action_space.shape[0]:
             raise OPPOError(f"the dataset has observations of size {data.obs_dim} and actions "
                             f"of size {data.act_dim}, the model "
                             f"{self.observation_space.shape[0]} and {self.action_space.shape[0]}"
-                            "; build the model from the dataset's spaces")
+                            f"; {fix}")
         space = data.action_space
         if isinstance(space, gym.spaces.Box) and not (
                 np.allclose(space.low, self.action_space.low)
                 and np.allclose(space.high, self.action_space.high)):
-            raise OPPOError("the dataset's action bounds differ from the model's action space; "
-                            "build the model from the dataset's spaces")
+            raise OPPOError(f"the dataset's action bounds differ from the model's action space; "
+                            f"{fix}")
         longest = int(data.lengths.max())
         if longest > self.config.max_timestep:
             raise OPPOError(f"the dataset has an episode of {longest} steps but max_timestep is "

@@ -6,6 +6,7 @@ import os
 import zipfile
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 from typer.testing import CliRunner
@@ -114,6 +115,8 @@ def test_a_failing_command_leaves_every_file_byte_identical(world, case):
     (["relabel", "-p", "{root}/prefs"], "relabel needs a dataset"),
     (["evaluate", "{root}/model.zip", "--episodes", "0"], "--episodes must be >= 1"),
     (["inspect", "{root}/model.zip", "--segments", "0"], "--segments must be >= 2"),
+    (["evaluate", "{root}/model.zip", "--episodes", "1", "--env", "CartPole-v1"],
+     "CartPole-v1 takes actions Discrete(2), the model gives Box("),
     (["relabel", DATASET, "-p", "{root}/prefs", "--steps", "0"], "--steps must be >= 1"),
     (["relabel", DATASET, "-p", "{root}/prefs", "--batch-size", "0"], "--batch-size"),
     (["relabel", DATASET, "-p", "{root}/prefs", "--learning-rate", "nan"], "--learning-rate"),
@@ -134,6 +137,18 @@ def test_bad_options_are_refused_before_any_work(world, args, message):
     before = snapshot(world)
     one_line_failure(invoke(*(a.format(root=world) for a in args)), message)
     assert snapshot(world) == before
+
+
+def test_inspect_on_a_dataset_of_another_task_names_the_sizes(world):
+    ep = behaviour_episodes(3, seed=2)
+    wide = [np.concatenate([o, o[:, :1]], axis=1) for o in ep["observations"]]  # 3 numbers
+    write_minari("oppo-sb/pointgoal/wide-v0", wide, ep["actions"], ep["rewards"], env=None,
+                 spaces=(gym.spaces.Box(-np.inf, np.inf, (3,), np.float32),
+                         gym.spaces.Box(-1, 1, (2,), np.float32)))
+    one_line_failure(invoke("inspect", world / "model.zip", "-d",
+                            "minari:oppo-sb/pointgoal/wide-v0"),
+                     "observations of size 3 and actions of size 2, the model 2 and 2; inspect "
+                     "the model on a dataset of its task")
 
 
 def test_outputs_of_the_wrong_kind_are_refused_before_work(world, tmp_path):
