@@ -361,7 +361,9 @@ def _read_csv(data: bytes) -> dict[str, np.ndarray]:
         raise OPPOError("pairs.csv is empty; it needs a header row") from None
     missing = [c for c in COLUMNS if c not in header]
     if missing:
-        raise OPPOError(f"pairs.csv lacks column(s) {', '.join(missing)}")
+        seen = ",".join(header)
+        raise OPPOError(f"pairs.csv lacks column(s) {', '.join(missing)}; its header reads "
+                        f"{seen[:80]!r} (the names are lower case, the separator a comma)")
     columns: dict[str, list[Any]] = {h: [] for h in header}
     for row in reader:
         if not row:

@@ -135,6 +135,17 @@ def test_malformed_csv_names_the_line(prefs, tmp_path):
         PreferenceSet.load(tmp_path / "p")
 
 
+def test_a_spreadsheets_csv_shows_its_header(prefs, tmp_path):
+    """Semicolons (a European spreadsheet's CSV) or capitalised names: the header is quoted."""
+    prefs.save(tmp_path / "p")
+    text = (tmp_path / "p" / "pairs.csv").read_text()
+    for changed in (text.replace(",", ";"), text.replace("episode_id_i", "Episode_ID_i")):
+        (tmp_path / "p" / "pairs.csv").write_text(changed)
+        with pytest.raises(OPPOError, match=r"lacks column\(s\) episode_id_i.*; its header reads "
+                           r"'(episode_id_i;start_i|Episode_ID_i,start_i).*separator a comma"):
+            PreferenceSet.load(tmp_path / "p")
+
+
 def test_unknown_format_version_is_rejected(prefs, tmp_path):
     prefs.save(tmp_path / "p")
     meta = json.loads((tmp_path / "p" / "metadata.json").read_text())
