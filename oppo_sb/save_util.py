@@ -197,6 +197,9 @@ def read_model(path: ModelTarget, kind: str = "oppo"
         with zipfile.ZipFile(source if isinstance(source, Path) else path) as zf:
             names = set(zf.namelist())
             missing = [e for e in ENTRIES if e not in names]
+            if missing and "policy.pth" in names:
+                raise OPPOError(f"{source} is a stable-baselines3 model file (policy.pth), not "
+                                "an oppo-sb one; load it with its own class (PPO.load, ...)")
             if missing:
                 raise OPPOError(f"{source} is not an oppo-sb model file (missing "
                                 f"{', '.join(missing)})")

@@ -115,6 +115,15 @@ def test_truncated_file_is_rejected(trained, tmp_path):
         OPPO.load(path)
 
 
+def test_an_sb3_model_file_is_named_as_one(env, tmp_path):
+    from stable_baselines3 import PPO
+
+    PPO("MlpPolicy", env, n_steps=16, batch_size=16).save(tmp_path / "ppo.zip")
+    with pytest.raises(OPPOError, match=r"is a stable-baselines3 model file \(policy.pth\), not "
+                       r"an oppo-sb one; load it with its own class"):
+        OPPO.load(tmp_path / "ppo.zip")
+
+
 def _rewrite_entry(path, name, change):
     """Rewrite one entry of a model zip through ``change(bytes) -> bytes`` (valid CRCs)."""
     with zipfile.ZipFile(path) as zf:
