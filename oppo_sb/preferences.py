@@ -400,7 +400,10 @@ def _read_npz(data: bytes) -> dict[str, np.ndarray]:
             for name in npz.files:
                 columns[name] = npz[name]
             return columns
-    except ValueError:  # numpy's refusal of an object array without pickle
+    except ValueError as exc:
+        if "allow_pickle" not in str(exc):  # a damaged array header, not an object array
+            raise OPPOError(f"pairs.npz column {name!r} is damaged; write it again with "
+                            "numpy.savez") from None
         raise OPPOError(f"pairs.npz column {name!r} holds Python objects, which are not read "
                         "without pickle; save it as numbers or fixed-width strings "
                         "(numpy.asarray(column, dtype=str))") from None
