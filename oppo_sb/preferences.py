@@ -32,6 +32,9 @@ INT_COLUMNS = ("episode_id_i", "start_i", "episode_id_j", "start_j", "length")
 COLUMNS = (*INT_COLUMNS, "y")
 OPTIONAL_COLUMNS = ("annotator_id", "query_id", "split")
 HELD_OUT_SPLITS = ("val", "valid", "validation", "test")
+TRAIN_SPLITS = ("train", "training", "", "none", "nan")
+"""``split`` values of rows trained on: the names, and an empty cell (a null comes out of a
+Parquet or pandas column as "None" or "nan")."""
 MAX_QUERIES = 10_000_000
 """The scripted teacher's largest budget (its pairs then take about 0.5 GB)."""
 
@@ -69,7 +72,8 @@ class PreferenceSet:
                 try:
                     values = values.astype(np.float64)
                 except (TypeError, ValueError):
-                    raise OPPOError("preference column y must hold numbers in [0, 1]") from None
+                    raise OPPOError("preference column y must hold numbers in [0, 1], "
+                                    "P(segment j preferred)") from None
             self.pairs[name] = values
         for name in OPTIONAL_COLUMNS:
             if name in self.pairs:
@@ -91,7 +95,7 @@ class PreferenceSet:
         pairs = {"episode_id_i": np.asarray(episode_id_i), "start_i": np.asarray(start_i),
                  "episode_id_j": np.asarray(episode_id_j), "start_j": np.asarray(start_j),
                  "length": np.broadcast_to(np.asarray(length), np.shape(y)).copy(),
-                 "y": _labels(y)}
+                 "y": np.asarray(y)}
         pairs.update({k: np.asarray(v) for k, v in optional.items()})
         return cls(pairs, dataset_metadata(as_trajectory_dataset(dataset), source,
                                            teacher or {}))
@@ -99,15 +103,20 @@ class PreferenceSet:
     # ----------------------------------------------------------------------------- checks
     def _check_rows(self) -> None:
         p = self.pairs
-        checks = (
+        checks = [
             (~np.isfinite(p["y"]) | (p["y"] < 0) | (p["y"] > 1), "y must be in [0, 1]"),
             (p["length"] < 1, "length must be >= 1"),
             ((p["start_i"] < 0) | (p["start_j"] < 0), "start must be >= 0"),
-        )
+        ]
+        if "split" in p:
+            known = np.isin(_split_names(p["split"]), TRAIN_SPLITS + HELD_OUT_SPLITS)
+            checks.append((~known, "split must be train (or empty) or held out "
+                                   f"({', '.join(HELD_OUT_SPLITS)}), not {{split!r}}"))
         for bad, message in checks:
             if bad.any():
                 row = int(np.argmax(bad))
-                raise self._row_error(row, message)
+                split = str(p["split"][row]) if "split" in p else None
+                raise self._row_error(row, message.format(split=split))
         if self.metadata:
             _check_metadata(self.metadata)
 
@@ -175,7 +184,7 @@ class PreferenceSet:
         """Rows marked held-out by the optional ``split`` column, or None without one."""
         if "split" not in self.pairs:
             return None
-        return np.isin(np.char.lower(self.pairs["split"]), HELD_OUT_SPLITS)
+        return np.isin(_split_names(self.pairs["split"]), HELD_OUT_SPLITS)
 
     def train_val_split(self, val_fraction: float, seed: int
                         ) -> tuple[PreferenceSet, PreferenceSet | None]:
@@ -309,12 +318,8 @@ def _read_set_files(source: Path) -> dict[str, bytes]:
                         "or re-download it") from None
 
 
-def _labels(y: Any) -> np.ndarray:
-    try:
-        return np.asarray(y, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise OPPOError("y must be numbers in [0, 1], P(segment j preferred); got "
-                        f"{str(y)[:60]}") from None
+def _split_names(split: np.ndarray) -> np.ndarray:
+    return np.char.strip(np.char.lower(split))
 
 
 def dataset_metadata(dataset: TrajectoryDataset, source: str,

@@ -161,7 +161,7 @@ def test_preference_sets_are_made_and_checked_on_a_minari_dataset(minari_store):
     assert prefs.metadata["dataset_total_steps"] == sum(len(a) for a in ep["actions"])
     prefs.validate(data)
     prefs.validate("minari:oppo-sb/pointgoal/direct-v0")
-    with pytest.raises(OPPOError, match=r"y must be numbers in \[0, 1\]"):
+    with pytest.raises(OPPOError, match=r"y must hold numbers in \[0, 1\], P\(segment j"):
         PreferenceSet.create(ids[:3], [0, 1, 2], ids[3:], [0, 0, 0], 5, ["j", "i", "="],
                              dataset=data)
 

@@ -106,6 +106,19 @@ def test_labels_out_of_range_are_rejected(prefs):
         PreferenceSet(pairs, prefs.metadata)
 
 
+def test_the_split_column_holds_out_its_named_rows_and_refuses_other_names(prefs):
+    n = len(prefs)
+    marked = np.where(np.arange(n) < 6, " VAL", np.where(np.arange(n) < 10, "None", "train"))
+    train, held_out = PreferenceSet({**prefs.pairs, "split": marked}, prefs.metadata
+                                    ).train_val_split(0.5, seed=0)
+    assert held_out is not None and len(held_out) == 6 and len(train) == n - 6  # null: train
+    for name in ("eval", "holdout", "1"):  # read as train before: silently trained on
+        with pytest.raises(OPPOError, match=f"row 3 .*split must be train \\(or empty\\) or "
+                           f"held out \\(val, valid, validation, test\\), not '{name}'"):
+            PreferenceSet({**prefs.pairs, "split": np.where(np.arange(n) == 3, name, "train")},
+                          prefs.metadata)
+
+
 def test_a_set_for_another_dataset_is_rejected(prefs, dataset):
     other = PreferenceSet(dict(prefs.pairs), {**prefs.metadata, "dataset_id": "x/y-v0"})
     with pytest.raises(OPPOError, match="made for dataset 'x/y-v0'"):
