@@ -10,7 +10,8 @@ Accepted inputs:
   ``label_human`` (pickles of lists or numpy arrays);
 - one ``.npz`` / ``.pkl`` file holding a mapping with the start indices under
   ``indices_1`` / ``indices`` / ``start_indices`` and ``indices_2`` / ``start_indices_2``, and the
-  labels under ``human_label`` / ``label_human`` / ``labels`` / ``label`` (Uni-RLHF's keys).
+  labels under ``human_label`` / ``label_human`` / ``labels`` / ``label`` (Uni-RLHF's keys),
+  one per query or as one-hot rows of two;
 - imitation's ``PreferenceDataset`` (``.save`` pickles it): each fragment is located in the
   dataset by its observations and actions; imitation's ``preferences`` (P(fragment 1
   preferred)) become y = 1 - preference.
@@ -95,7 +96,7 @@ def _read_mapping(path: Path) -> dict[str, Any]:
 def _pick(mapping: dict[str, Any], keys: tuple[str, ...], what: str, source: Path) -> np.ndarray:
     for key in keys:
         if key in mapping:
-            return np.asarray(mapping[key]).reshape(-1)
+            return np.asarray(mapping[key])
     raise OPPOError(f"{source} has no {what} (looked for {', '.join(keys)})")
 
 
@@ -111,13 +112,29 @@ def read_label_file(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarra
         if not (first and second and labels.exists()):
             raise OPPOError(f"{source} is not a Preference Transformer label folder (needs "
                             "indices_num<N>, indices_2_num<N> and label_human)")
-        arrays = [np.asarray(safe_unpickle(p.read_bytes(), p)).reshape(-1)
-                  for p in (first[0], second[0], labels)]
-        return arrays[0], arrays[1], arrays[2]
+        arrays = [np.asarray(safe_unpickle(p.read_bytes(), p)) for p in (first[0], second[0])]
+        return (arrays[0].reshape(-1), arrays[1].reshape(-1),
+                _label_column(np.asarray(safe_unpickle(labels.read_bytes(), labels)), labels))
     mapping = _read_mapping(source)
-    return (_pick(mapping, _FIRST_KEYS, "first-segment indices", source),
-            _pick(mapping, _SECOND_KEYS, "second-segment indices", source),
-            _pick(mapping, _LABEL_KEYS, "labels", source))
+    return (_pick(mapping, _FIRST_KEYS, "first-segment indices", source).reshape(-1),
+            _pick(mapping, _SECOND_KEYS, "second-segment indices", source).reshape(-1),
+            _label_column(_pick(mapping, _LABEL_KEYS, "labels", source), source))
+
+
+def _label_column(labels: np.ndarray, source: str | Path) -> np.ndarray:
+    """One label per query: 0, 1 or -1 as given, or one-hot rows (N, 2) ([1, 0] first
+    better, [0, 1] second, [0.5, 0.5] equal), read as their second column: P(second)."""
+    if labels.ndim == 2 and labels.shape[1] == 2:
+        rows = labels.astype(np.float64)
+        if not (np.isclose(rows.sum(1), 1.0) & (rows >= 0).all(1)).all():
+            row = int(np.argmax(~(np.isclose(rows.sum(1), 1.0) & (rows >= 0).all(1))))
+            raise OPPOError(f"{source}: label row {row} ({rows[row].tolist()}) is not one-hot "
+                            "([1, 0], [0, 1] or [0.5, 0.5])")
+        return rows[:, 1]
+    if labels.ndim > 1 and labels.size != labels.shape[0]:
+        raise OPPOError(f"{source}: labels of shape {labels.shape}; expected one per query "
+                        "(0, 1 or -1) or one-hot rows of two")
+    return labels.reshape(-1)
 
 
 def from_global_indices(dataset: TrajectoryDataset, first: np.ndarray, second: np.ndarray,

@@ -39,6 +39,20 @@ def test_uni_rlhf_style_npz(dataset, tmp_path):
     assert prefs["y"].tolist() == [1.0, 0.0] and prefs["episode_id_j"].tolist() == [1, 1]
 
 
+def test_one_hot_label_rows_read_as_p_of_the_second(dataset, tmp_path):
+    starts = {"start_indices": np.array([0, 5, 10]), "start_indices_2": np.array([50, 60, 70])}
+    np.savez(tmp_path / "labels.npz", **starts,
+             human_label=np.array([[1, 0], [0, 1], [0.5, 0.5]]))
+    prefs = from_global_indices(dataset, *read_label_file(tmp_path / "labels.npz"), length=4)
+    assert prefs["y"].tolist() == [0.0, 1.0, 0.5]
+    for labels, message in ((np.array([[1, 1], [0, 1], [1, 0]]), r"label row 0 \(\[1.0, 1.0\]\) "
+                             "is not one-hot"),
+                            (np.zeros((3, 3)), r"labels of shape \(3, 3\); expected one per")):
+        np.savez(tmp_path / "labels.npz", **starts, human_label=labels)
+        with pytest.raises(OPPOError, match=message):
+            read_label_file(tmp_path / "labels.npz")
+
+
 def test_segments_crossing_an_episode_end_are_named(dataset, tmp_path):
     with pytest.raises(OPPOError, match="row 0 \\(0-based\\): start_i \\+ length exceeds"):
         from_global_indices(dataset, np.array([38]), np.array([0]), np.array([1]), length=5)
