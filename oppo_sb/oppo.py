@@ -136,8 +136,9 @@ def order_pairs(z_i: torch.Tensor, z_j: torch.Tensor,
 class OPPO:
     """OPPO with the stable-baselines3 model interface.
 
-    :param env: a gymnasium env or VecEnv (used for ``get_env`` and evaluation callbacks), or
-        an observation space, in which case ``action_space`` is required. Observations may be
+    :param env: a gymnasium env, env id (made with ``gymnasium.make``, as SB3 takes one) or
+        VecEnv (used for ``get_env`` and evaluation callbacks), or an observation space, in
+        which case ``action_space`` is required. Observations may be
         structured (Dict, Tuple, a Box of any shape, Discrete; e.g. Minari's mazes): the
         networks read them flattened as ``gymnasium.spaces.flatten`` does
         (``observation_space``, the flat Box) and ``predict`` takes them as the env returns
@@ -983,11 +984,20 @@ def _check_seed(seed: Any) -> None:
 
 
 def _as_vec_env(env: Any) -> VecEnv:
+    if isinstance(env, str) and env.endswith("Policy"):  # SB3's PPO("MlpPolicy", env)
+        raise OPPOError(f"OPPO takes no policy name ({env!r}; its policy is its context "
+                        "transformer): give the env first, OPPO(env), or "
+                        "OPPO(observation_space, action_space)")
+    if isinstance(env, str):  # an env id, as SB3 takes it
+        from oppo_sb.envs.build import make_env
+
+        env = make_env(env)
     if isinstance(env, VecEnv):
         return env
     if isinstance(env, gym.Env):
         return DummyVecEnv([lambda: env])
-    raise OPPOError(f"expected a gymnasium Env, a VecEnv or a Space, got {type(env).__name__}")
+    raise OPPOError(f"expected a gymnasium Env or env id, a VecEnv or a Space, got "
+                    f"{type(env).__name__}")
 
 
 def _as_callback(callback: Any) -> BaseCallback:

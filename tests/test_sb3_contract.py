@@ -205,6 +205,17 @@ def test_set_random_seed_restarts_training_from_the_seed_as_sb3s(trained, env, d
         model.set_random_seed(-1)
 
 
+def test_an_env_id_is_made_and_a_policy_name_is_refused_as_an_sb3_user_writes_them(trained):
+    model = OPPO("oppo_sb/PointGoal-v0", config=TINY)
+    assert model.observation_space.shape == (2,) and model.get_env().num_envs == 1
+    trained.set_env("oppo_sb/PointGoal-v0")
+    with pytest.raises(OPPOError, match=r"OPPO takes no policy name \('MlpPolicy'.*give the "
+                       r"env first, OPPO\(env\)"):
+        OPPO("MlpPolicy", "oppo_sb/PointGoal-v0")
+    with pytest.raises(OPPOError, match="environment 'Nope-v0' is not available"):
+        OPPO("Nope-v0")
+
+
 def test_total_timesteps_is_taken_as_sb3_spells_it(model, dataset, prefs):
     model.learn(dataset, prefs, total_timesteps=7, log_interval=0)
     assert model.num_timesteps == 7
