@@ -30,6 +30,7 @@ import numpy as np
 
 from oppo_sb.errors import OPPOError
 from oppo_sb.minari_io import TASKS, Task, check_new_id, local_id, write_minari
+from oppo_sb.oppo import make_env
 from oppo_sb.save_util import atomic_bytes, read_json
 
 ALGORITHMS = ("ppo", "sac")
@@ -126,17 +127,6 @@ class EpisodeRecorder(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray
         if terminated or truncated:
             self.episodes.append({k: np.asarray(v) for k, v in cur.items()})
         return obs, reward, terminated, truncated, info
-
-
-def make_env(env_id: str) -> gym.Env[Any, Any]:
-    try:
-        return gym.make(env_id)
-    except gym.error.Error as exc:
-        raise OPPOError(f"environment {env_id!r} is not available ({exc}); install "
-                        "gymnasium[mujoco] or register the env") from None
-    except ImportError as exc:
-        raise OPPOError(f"environment {env_id!r} needs a missing package ({exc.name}); "
-                        "install gymnasium[mujoco]") from None
 
 
 def rollouts(env_id: str, act: Callable[[np.ndarray], np.ndarray], seed: int,

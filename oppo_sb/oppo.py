@@ -983,14 +983,24 @@ def _check_seed(seed: Any) -> None:
         raise OPPOError(f"seed must be an integer in [0, 2**32), got {seed!r}")
 
 
+def make_env(env_id: str) -> gym.Env[Any, Any]:
+    """``gymnasium.make(env_id)``, failing in one line that says what to install."""
+    try:
+        return gym.make(env_id)
+    except gym.error.Error as exc:
+        raise OPPOError(f"environment {env_id!r} is not available ({exc}); install "
+                        "gymnasium[mujoco] or register the env") from None
+    except ImportError as exc:
+        raise OPPOError(f"environment {env_id!r} needs a missing package ({exc.name}); "
+                        "install gymnasium[mujoco]") from None
+
+
 def _as_vec_env(env: Any) -> VecEnv:
     if isinstance(env, str) and env.endswith("Policy"):  # SB3's PPO("MlpPolicy", env)
         raise OPPOError(f"OPPO takes no policy name ({env!r}; its policy is its context "
                         "transformer): give the env first, OPPO(env), or "
                         "OPPO(observation_space, action_space)")
     if isinstance(env, str):  # an env id, as SB3 takes it
-        from oppo_sb.envs.build import make_env
-
         env = make_env(env)
     if isinstance(env, VecEnv):
         return env
