@@ -25,7 +25,13 @@ import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn.functional as F
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
+from stable_baselines3.common.callbacks import (
+    BaseCallback,
+    CallbackList,
+    ConvertCallback,
+    ProgressBarCallback,
+    StopTrainingOnMaxEpisodes,
+)
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.utils import configure_logger
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
@@ -329,6 +335,8 @@ class OPPO:
         if isinstance(log_interval, bool) or not isinstance(log_interval, int | np.integer):
             raise OPPOError(f"log_interval must be an integer (0: no progress records), got "
                             f"{log_interval!r}")
+        callback, bar_asked = _offline_callback(_as_callback(callback))
+        progress_bar = progress_bar or bar_asked
         data = as_trajectory_dataset(dataset)
         prefs = as_preference_set(preferences)
         self._check_data(data, prefs)
@@ -349,9 +357,9 @@ class OPPO:
         if not self._custom_logger:
             self._logger = configure_logger(self.verbose, self.tensorboard_log, tb_log_name,
                                             reset_num_timesteps)
-        callback = _as_callback(callback)
         callback.init_callback(self)
         total = self.num_timesteps + total_steps if not reset_num_timesteps else total_steps
+        total_timesteps = total  # what SB3's callbacks read: the step count to reach
         callback.on_training_start(locals(), globals())
         with torch.random.fork_rng(devices=[]), _progress(progress_bar, total_steps) as bar:
             torch.set_rng_state(self._torch_rng)
@@ -1021,6 +1029,22 @@ def _as_callback(callback: Any) -> BaseCallback:
         return ConvertCallback(callback)
     raise OPPOError(f"callback must be a BaseCallback, a list of them or a function, got "
                     f"{type(callback).__name__}")
+
+
+def _offline_callback(callback: BaseCallback) -> tuple[BaseCallback, bool]:
+    """The callback without SB3's ProgressBarCallback (which counts env steps; whether one
+    was given comes back, for OPPO's own bar in gradient steps), refusing callbacks that
+    count env episodes, which offline training has none of."""
+    if isinstance(callback, StopTrainingOnMaxEpisodes):
+        raise OPPOError("StopTrainingOnMaxEpisodes counts env episodes, and offline training "
+                        "runs none; stop after gradient steps with total_steps, or on "
+                        "evaluations with EvalCallback(callback_after_eval=...)")
+    if isinstance(callback, ProgressBarCallback):
+        return CallbackList([]), True
+    if isinstance(callback, CallbackList):
+        kept = [_offline_callback(c) for c in callback.callbacks]
+        return CallbackList([c for c, _ in kept]), any(bar for _, bar in kept)
+    return callback, False
 
 
 @contextmanager

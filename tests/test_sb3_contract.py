@@ -123,6 +123,31 @@ def test_progress_bar_counts_gradient_steps(model, dataset, prefs, capsys):
     assert "7/7" in capsys.readouterr().out
 
 
+def test_sb3_callbacks_that_count_env_steps_or_episodes(model, dataset, prefs, capsys):
+    """SB3's ProgressBarCallback becomes OPPO's bar in gradient steps (its own counts env
+    steps and failed on the missing count); StopTrainingOnMaxEpisodes is refused in one
+    line; callbacks read locals["total_timesteps"] as the step count to reach, as in SB3."""
+    from stable_baselines3.common.callbacks import ProgressBarCallback, StopTrainingOnMaxEpisodes
+
+    class Reads(BaseCallback):
+        def _on_training_start(self) -> None:
+            self.target = self.locals["total_timesteps"]
+
+        def _on_step(self) -> bool:
+            return True
+
+    reads = Reads()
+    model.learn(dataset, prefs, total_steps=7, log_interval=0,
+                callback=[ProgressBarCallback(), reads])
+    assert "7/7" in capsys.readouterr().out and reads.target == 7
+    model.learn(dataset, prefs, total_steps=3, log_interval=0, callback=reads,
+                reset_num_timesteps=False)
+    assert reads.target == 10
+    with pytest.raises(OPPOError, match="StopTrainingOnMaxEpisodes counts env episodes"):
+        model.learn(dataset, prefs, total_steps=3, callback=[StopTrainingOnMaxEpisodes(2)])
+    assert model.num_timesteps == 10
+
+
 def test_get_env_recovers_the_datasets_env(dataset, prefs):
     m = OPPO(gym.spaces.Box(-2, 2, (2,)), gym.spaces.Box(-1, 1, (2,)), config=TINY)
     assert m.get_env() is None
