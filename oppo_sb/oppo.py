@@ -29,12 +29,13 @@ from stable_baselines3.common.callbacks import (
     BaseCallback,
     CallbackList,
     ConvertCallback,
+    EvalCallback,
     ProgressBarCallback,
     StopTrainingOnMaxEpisodes,
 )
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.utils import configure_logger
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, unwrap_vec_normalize
 
 from oppo_sb import __version__
 from oppo_sb.config import OPPOConfig
@@ -1010,12 +1011,24 @@ def _as_vec_env(env: Any) -> VecEnv:
                         "OPPO(observation_space, action_space)")
     if isinstance(env, str):  # an env id, as SB3 takes it
         env = make_env(env)
-    if isinstance(env, VecEnv):
-        return env
     if isinstance(env, gym.Env):
-        return DummyVecEnv([lambda: env])
-    raise OPPOError(f"expected a gymnasium Env or env id, a VecEnv or a Space, got "
-                    f"{type(env).__name__}")
+        env = DummyVecEnv([lambda: env])
+    if not isinstance(env, VecEnv):
+        raise OPPOError(f"expected a gymnasium Env or env id, a VecEnv or a Space, got "
+                        f"{type(env).__name__}")
+    _check_raw_observations(env, "the env")
+    return env
+
+
+def _check_raw_observations(env: VecEnv, what: str) -> None:
+    """Refuse an env that normalises its observations: the model scales them itself, with
+    its dataset's statistics, so a normalising wrapper would scale them twice."""
+    vec_normalize = unwrap_vec_normalize(env)
+    if (vec_normalize is not None and vec_normalize.norm_obs) \
+            or any(env.env_is_wrapped(gym.wrappers.NormalizeObservation)):
+        raise OPPOError(f"{what} normalises observations, which OPPO does itself with its "
+                        "dataset's statistics; give it without VecNormalize (or with "
+                        "norm_obs=False) and without NormalizeObservation")
 
 
 def _as_callback(callback: Any) -> BaseCallback:
@@ -1041,6 +1054,8 @@ def _offline_callback(callback: BaseCallback) -> tuple[BaseCallback, bool]:
                         "evaluations with EvalCallback(callback_after_eval=...)")
     if isinstance(callback, ProgressBarCallback):
         return CallbackList([]), True
+    if isinstance(callback, EvalCallback):
+        _check_raw_observations(callback.eval_env, "EvalCallback's eval_env")
     if isinstance(callback, CallbackList):
         kept = [_offline_callback(c) for c in callback.callbacks]
         return CallbackList([c for c, _ in kept]), any(bar for _, bar in kept)

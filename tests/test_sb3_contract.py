@@ -148,6 +148,27 @@ def test_sb3_callbacks_that_count_env_steps_or_episodes(model, dataset, prefs, c
     assert model.num_timesteps == 10
 
 
+def test_envs_that_normalise_observations_are_refused(model, dataset, prefs):
+    """OPPO scales observations with its dataset's statistics: an env under VecNormalize or
+    NormalizeObservation (as an online SB3 setup often has) would scale them twice, so it is
+    refused in one line, as the env, through set_env and as EvalCallback's eval_env."""
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    normalised = [VecNormalize(_vec_env(1), norm_reward=False),
+                  gym.wrappers.NormalizeObservation(gym.make("oppo_sb/PointGoal-v0"))]
+    for env in normalised:
+        with pytest.raises(OPPOError, match="normalises observations"):
+            OPPO(env, config=TINY)
+        with pytest.raises(OPPOError, match="normalises observations"):
+            model.set_env(env)
+    with pytest.raises(OPPOError, match="EvalCallback's eval_env normalises observations"):
+        model.learn(dataset, prefs, total_steps=2, callback=[EvalCallback(normalised[0])])
+    assert model.num_timesteps == 0
+    # rewards alone may be normalised: the observations reach the model as they are
+    model.set_env(VecNormalize(_vec_env(1), norm_obs=False))
+    assert model.get_env().num_envs == 1
+
+
 def test_get_env_recovers_the_datasets_env(dataset, prefs):
     m = OPPO(gym.spaces.Box(-2, 2, (2,)), gym.spaces.Box(-1, 1, (2,)), config=TINY)
     assert m.get_env() is None
