@@ -858,8 +858,6 @@ def inspect_model(
     from oppo_sb.analysis import context_use, plot_z_space, z_space
 
     data = _dataset(spec)
-    # another dataset's steps would fail deep in the encoder
-    model._check_dataset(data, "inspect the model on a dataset of its task (--dataset)")
     space = z_space(model, data, segments, seed)
     q = np.quantile(space.distance, [0, 0.25, 0.5, 0.75, 1])
     stats = Table("min", "25%", "median", "75%", "max", "z* percentile",

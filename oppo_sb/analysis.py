@@ -32,8 +32,14 @@ class ZSpace:
         return float(self.returns[near].mean())
 
 
+def _check_task(model: Any, data: TrajectoryDataset) -> None:
+    """Another task's steps would fail deep in the encoder: say so in one line."""
+    model._check_dataset(data, "inspect the model on a dataset of its task")
+
+
 def z_space(model: Any, data: TrajectoryDataset, segments: int = 1000, seed: int = 0) -> ZSpace:
     """Embed ``segments`` random windows of ``context_len`` steps and place z* among them."""
+    _check_task(model, data)
     length = model.config.context_len
     index = data.window_index(np.random.default_rng(seed), segments, length)
     z = model.encode(data.gather(*index, length))
@@ -70,6 +76,7 @@ def deployment_contexts(model: Any, data: TrajectoryDataset, windows: int = 1000
     """Contexts to deploy besides z*, from ``windows`` random dataset windows' embeddings:
     ``z*-rescaled`` (z* scaled to their mean norm: the policy saw contexts of that size) and
     ``z-nearest`` (the embedding nearest to z*: a context the policy was trained on)."""
+    _check_task(model, data)
     length = model.config.context_len
     z = model.encode(data.gather(*data.window_index(np.random.default_rng(seed), windows,
                                                     length), length))
@@ -89,6 +96,7 @@ def context_use(model: Any, data: TrajectoryDataset, windows: int = 1000, seed: 
 
     from oppo_sb.oppo import him_loss
 
+    _check_task(model, data)
     rng = np.random.default_rng(seed)
     length = model.config.context_len
     index = data.window_index(rng, windows, length)
@@ -141,6 +149,7 @@ def preference_ordering(model: Any, data: TrajectoryDataset, prefs: Any,
     from oppo_sb.oppo import _preference_accuracy
     from oppo_sb.preferences import as_preference_set
 
+    _check_task(model, data)
     prefs = as_preference_set(prefs)
     prefs.validate(data)
     if len(prefs) == 0:

@@ -106,3 +106,20 @@ def test_z_star_orders_pairs_by_distance_and_flipped_labels_flip_it(trained, dat
     flipped = PreferenceSet({**fresh.pairs, "y": 1.0 - y}, fresh.metadata)
     assert preference_ordering(trained, dataset, flipped).accuracy == pytest.approx(
         1.0 - got.accuracy, abs=1e-6)
+
+
+def test_every_analysis_refuses_a_dataset_of_another_task(trained, dataset, prefs):
+    """A dataset whose steps are sized otherwise than the model's fails in one line naming
+    both sizes, not deep in the encoder."""
+    from oppo_sb import OPPOError, TrajectoryDataset
+    from oppo_sb.analysis import deployment_contexts, preference_ordering, z_space
+
+    cuts = dataset.offsets[1:-1]
+    wider = TrajectoryDataset(
+        np.split(np.concatenate([dataset.observations, dataset.observations[:, :1]], 1), cuts),
+        np.split(dataset.actions, cuts), np.split(dataset.rewards, cuts))
+    for analyse in (z_space, deployment_contexts, context_use,
+                    lambda m, d: preference_ordering(m, d, prefs)):
+        with pytest.raises(OPPOError, match="observations of size 3 and actions of size 2, "
+                           "the model 2 and 2; inspect the model on a dataset of its task"):
+            analyse(trained, wider)
