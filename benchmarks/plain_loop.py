@@ -6,8 +6,12 @@ Trains OPPO (the benchmarks' ``cpu`` preset, 1000 scripted labels) on a locally 
 or loads ``--model``, then plays the same seeded episodes three ways: the plain loop with
 ``model.reset()`` at each ``env.reset()``, the loop that passes ``state`` back (as
 ``evaluate_policy`` does), and a one-step history (``model.reset()`` before every call, what a
-stateless ``predict`` did before the model kept its own history). Prints return and length
-per way.
+stateless ``predict`` did before the model kept its own history). Then, on one env in a
+VecEnv (seeded once, as SB3 seeds one), SB3's own loop on ``model.get_env()`` (``obs =
+env.reset()``, ``action, _ = model.predict(obs)``, ``env.step(action)``, no ``episode_start``)
+against ``evaluate_policy`` on the same env and seed, and the same loop fed copies of the
+observations, so that predict cannot tell they came from the env that reset (what that loop
+did before the env said which envs it reset). Prints return and length per way.
 """
 
 from __future__ import annotations
@@ -17,6 +21,9 @@ import time
 
 import gymnasium as gym
 import numpy as np
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv
 
 from oppo_sb import OPPO, OPPOConfig, scripted_preferences
 from oppo_sb.minari_io import as_trajectory_dataset
@@ -45,6 +52,26 @@ def play(model: OPPO, env_id: str, episodes: int, seed: int, way: str
     return np.array(returns), np.array(lengths)
 
 
+def play_vec(model: OPPO, env_id: str, episodes: int, seed: int, way: str
+             ) -> tuple[np.ndarray, np.ndarray]:
+    model.set_env(DummyVecEnv([lambda: Monitor(gym.make(env_id))]))
+    env = model.get_env()
+    assert env is not None
+    env.seed(seed)
+    if way == "evaluate_policy":
+        returns, lengths = evaluate_policy(model, env, n_eval_episodes=episodes,
+                                           return_episode_rewards=True)
+        return np.array(returns), np.array(lengths)
+    model.reset()  # both loops start afresh: they differ in the episodes after the first
+    obs = env.reset()
+    finished: list[dict[str, float]] = []
+    while len(finished) < episodes:
+        action, _ = model.predict(np.array(obs) if way == "sb3-loop-unseen" else obs)
+        obs, _, _, infos = env.step(action)
+        finished += [info["episode"] for info in infos if "episode" in info]
+    return np.array([e["r"] for e in finished]), np.array([e["l"] for e in finished])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", default="hopper-medium-replay")
@@ -66,9 +93,10 @@ def main() -> None:
                     log_interval=0)
         print(f"trained {args.steps} steps in {time.perf_counter() - started:.0f} s")
     env_id = data.env_spec.id
-    for way in ("plain", "state", "one-step"):
-        returns, lengths = play(model, env_id, args.episodes, 1000, way)
-        print(f"{way:<9} return {returns.mean():8.1f} +- {returns.std():6.1f}   "
+    for way in ("plain", "state", "one-step", "evaluate_policy", "sb3-loop", "sb3-loop-unseen"):
+        player = play if way in ("plain", "state", "one-step") else play_vec
+        returns, lengths = player(model, env_id, args.episodes, 1000, way)
+        print(f"{way:<15} return {returns.mean():8.1f} +- {returns.std():6.1f}   "
               f"length {lengths.mean():6.1f}   returns {np.round(returns, 1).tolist()}")
 
 

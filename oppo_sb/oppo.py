@@ -35,7 +35,13 @@ from stable_baselines3.common.callbacks import (
 )
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.utils import configure_logger
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, unwrap_vec_normalize
+from stable_baselines3.common.vec_env import (
+    DummyVecEnv,
+    VecEnv,
+    VecEnvWrapper,
+    unwrap_vec_normalize,
+)
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
 from oppo_sb import __version__
 from oppo_sb.config import OPPOConfig
@@ -261,10 +267,13 @@ class OPPO:
 
     # ------------------------------------------------------------------ SB3 model interface
     def get_env(self) -> VecEnv | None:
-        """The env given at construction, or the dataset's own env once ``learn`` saw one."""
+        """The env given at construction, or the dataset's own env once ``learn`` saw one.
+        It tells :meth:`predict` which of its envs begin an episode with the observations it
+        returns, so SB3's ``obs = env.reset(); action, _ = model.predict(obs); obs, _, dones,
+        _ = env.step(action)`` loop needs no ``episode_start``."""
         if self.env is None and self._env_spec is not None:
             try:
-                self.env = DummyVecEnv([lambda: gym.make(self._env_spec)])
+                self.env = EpisodeStarts(DummyVecEnv([lambda: gym.make(self._env_spec)]))
             except (gym.error.Error, ImportError):  # the dataset's env is not installed here
                 self._env_spec = None
         return self.env
@@ -358,7 +367,13 @@ class OPPO:
         if not self._custom_logger:
             self._logger = configure_logger(self.verbose, self.tensorboard_log, tb_log_name,
                                             reset_num_timesteps)
-        callback.init_callback(self)
+        env = self.get_env()
+        if isinstance(env, EpisodeStarts):  # callbacks see the env as it was given (SB3's
+            self.env = env.venv             # EvalCallback compares its type with eval_env's)
+        try:
+            callback.init_callback(self)
+        finally:
+            self.env = env
         total = self.num_timesteps + total_steps if not reset_num_timesteps else total_steps
         total_timesteps = total  # what SB3's callbacks read: the step count to reach
         callback.on_training_start(locals(), globals())
@@ -630,11 +645,13 @@ class OPPO:
         and the model keeps nothing. With ``state=None`` the model continues its own history
         of the batch it last saw, so a plain ``action, _ = model.predict(obs)`` loop acts as
         the state path does; call :meth:`reset` (or pass ``episode_start=True``) at each
-        ``env.reset()``. Either way, rows whose ``episode_start`` is set are cleared before
-        the observation is added. The model's own history also starts afresh when the batch
-        size changes and when a row reaches ``config.max_timestep`` steps (no episode is
-        longer). Observations from ``HistoryWrapper`` carry their own history and return
-        ``state=None``. The policy is deterministic, so ``deterministic`` changes nothing.
+        ``env.reset()``, except on observations just returned by :meth:`get_env`'s env, which
+        says itself which envs it reset (SB3's own loop). Either way, rows whose
+        ``episode_start`` is set are cleared before the observation is added. The model's
+        own history also starts afresh when the batch size changes and when a row reaches
+        ``config.max_timestep`` steps (no episode is longer). Observations from
+        ``HistoryWrapper`` carry their own history and return ``state=None``. The policy is
+        deterministic, so ``deterministic`` changes nothing.
         """
         if isinstance(observation, Mapping) and (self.env_observation_space is None
                                                  or set(HISTORY_KEYS) <= set(observation)):
@@ -661,6 +678,10 @@ class OPPO:
             before = None if self._history is None else self._history.copy()
             buffer = self._own_history(len(obs))
             starts |= buffer.lengths >= self.config.max_timestep
+            noted = self.env.starts_of(observation) if isinstance(self.env, EpisodeStarts) \
+                else None
+            if episode_start is None and noted is not None and len(noted) == len(obs):
+                starts |= noted
         else:
             self._disown(state)
             buffer = ContextBuffer.from_state(state)
@@ -1017,7 +1038,41 @@ def _as_vec_env(env: Any) -> VecEnv:
         raise OPPOError(f"expected a gymnasium Env or env id, a VecEnv or a Space, got "
                         f"{type(env).__name__}")
     _check_raw_observations(env, "the env")
-    return env
+    return env if isinstance(env, EpisodeStarts) else EpisodeStarts(env)
+
+
+class EpisodeStarts(VecEnvWrapper):
+    """The model's env as :meth:`OPPO.get_env` hands it out: it notes which envs begin an
+    episode with the observations it returns (all of them at ``reset``, the finished ones
+    after a step, which a VecEnv resets itself), so that ``predict`` on those very
+    observations, with no ``episode_start``, clears those envs' histories as SB3's recurrent
+    policies clear theirs on ``episode_start=dones``. Anything else is the wrapped env's."""
+
+    def __init__(self, venv: VecEnv) -> None:
+        super().__init__(venv)
+        self._observations: Any = None
+        self._starts: np.ndarray | None = None
+
+    def reset(self) -> VecEnvObs:
+        observations = self.venv.reset()
+        self._note(observations, np.ones(self.num_envs, dtype=bool))
+        return observations
+
+    def step_wait(self) -> VecEnvStepReturn:
+        observations, rewards, dones, infos = self.venv.step_wait()
+        self._note(observations, np.asarray(dones, dtype=bool).reshape(-1))
+        return observations, rewards, dones, infos
+
+    def _note(self, observations: Any, starts: np.ndarray) -> None:
+        self._observations, self._starts = observations, starts.copy()
+
+    def starts_of(self, observations: Any) -> np.ndarray | None:
+        """Which envs begin an episode with ``observations``, once, if they are the very
+        object this env returned last (a copy or another env's are not taken for them)."""
+        if self._starts is None or observations is not self._observations:
+            return None
+        starts, self._starts = self._starts, None
+        return starts
 
 
 def _check_raw_observations(env: VecEnv, what: str) -> None:

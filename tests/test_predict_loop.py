@@ -65,6 +65,29 @@ def test_vec_env_plain_loop_with_dones_matches_evaluate_policy(trained):
     assert np.allclose(sorted(returns[:4]), sorted(expected), atol=1e-4)
 
 
+def test_sb3s_own_loop_on_get_env_needs_no_episode_start(trained):
+    """SB3's README loop on the model's env: obs = env.reset(); action, _ = model.predict(obs);
+    obs, _, dones, _ = env.step(action), with no episode_start: the env the model hands out
+    tells predict which of its envs it reset, as evaluate_policy's episode_start does."""
+    trained.set_env(DummyVecEnv([lambda: Monitor(gym.make("oppo_sb/PointGoal-v0"))] * 2))
+    env = trained.get_env()
+    env.seed(11)
+    expected, _ = evaluate_policy(trained, env, n_eval_episodes=4, return_episode_rewards=True)
+    for _ in range(2):  # a second reset starts every history afresh again
+        env.seed(11)
+        obs, returns = env.reset(), []
+        while len(returns) < 4:
+            action, _ = trained.predict(obs)
+            obs, _, _, infos = env.step(action)
+            returns += [info["episode"]["r"] for info in infos if "episode" in info]
+        assert np.allclose(sorted(returns[:4]), sorted(expected), atol=1e-4)
+    # observations of another origin are not taken for the env's: no reset is read into them
+    obs = env.reset()
+    trained.predict(obs)
+    _, state = trained.predict(obs.copy())
+    assert (state[3] == 2).all()
+
+
 def test_gymnasium_vector_env_with_same_step_autoreset_acts_as_one_env(trained):
     """README: gym.make_vec with SAME_STEP autoreset and episode_start = the last dones."""
     expected, _ = _episodes(trained, 3, 3, "state")
