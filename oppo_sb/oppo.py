@@ -680,7 +680,7 @@ class OPPO:
             starts |= buffer.lengths >= self.config.max_timestep
             noted = self.env.starts_of(observation) if isinstance(self.env, EpisodeStarts) \
                 else None
-            if episode_start is None and noted is not None and len(noted) == len(obs):
+            if episode_start is None and noted is not None:
                 starts |= noted
         else:
             self._disown(state)
