@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from oppo_sb.envs.build import Budget, Builder
+from oppo_sb.errors import OPPOError
 
 
 def folder_size(path: Path) -> int:
@@ -40,7 +41,10 @@ def main() -> None:
                     n_envs=args.n_envs)
     builder = Builder(args.task, budget, seed=args.seed, workdir=args.workdir,
                       progress=progress)
-    out = builder.build(["medium", "medium-replay"])
+    try:
+        out = builder.build(["medium", "medium-replay"])
+    except OPPOError as exc:  # e.g. the datasets already exist: one line, not a traceback
+        raise SystemExit(f"build_cost: {exc}") from None
     elapsed = time.perf_counter() - started
     state = builder._state()
     print(f"\n{args.task}: built medium + medium-replay in {elapsed / 60:.1f} min; behaviour "

@@ -323,8 +323,11 @@ def check_new_id(*dataset_ids: str) -> None:
     taken = [i for i in dataset_ids if i in minari.list_local_datasets()]
     if taken:
         names = ", ".join(repr(i) for i in taken)
-        raise OPPOError(f"dataset {names} already exists locally; delete it with "
-                        f"'minari delete {' '.join(taken)}' or choose another id")
+        one = len(taken) == 1
+        raise OPPOError(f"{'dataset' if one else 'datasets'} {names} already "
+                        f"{'exists' if one else 'exist'} locally; delete "
+                        f"{'it' if one else 'them'} with 'minari delete {' '.join(taken)}' "
+                        f"or choose another id")
 
 
 def write_minari(dataset_id: str, observations: Sequence[Any],

@@ -180,8 +180,11 @@ def test_a_build_refuses_ids_the_store_holds_before_training(built, monkeypatch)
     _, _, _, root = built  # the fixture's store holds pointgoal medium, medium-replay, random
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(root / "minari"))
     again = Builder("pointgoal", TINY_BUDGET, seed=0, workdir=root / "fresh-work")
-    with pytest.raises(OPPOError, match="oppo-sb/pointgoal/medium-v0.*already exists.*"
-                                        "minari delete oppo-sb/pointgoal/medium-v0"):
+    with pytest.raises(OPPOError, match="datasets 'oppo-sb/pointgoal/medium-v0', "
+                                        "'oppo-sb/pointgoal/random-v0' already exist.*"
+                                        "delete them with 'minari delete "
+                                        "oppo-sb/pointgoal/medium-v0 "
+                                        "oppo-sb/pointgoal/random-v0'"):
         again.build(["medium", "random"])
     assert not (root / "fresh-work").exists()  # nothing trained
 
