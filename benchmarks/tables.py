@@ -391,16 +391,20 @@ def context_table(runs: Sequence[dict[str, Any]], contexts: Sequence[dict[str, A
             return "-"
         rates = [r["success_rate"] for r in group if r.get("success_rate") is not None]
         text = f"{np.mean([r['score'] for r in group]):.1f}"
-        return text + (f" ({100 * np.mean(rates):.0f}%)" if rates else "")
+        if not rates:
+            return text
+        some = f", n={len(rates)}" if len(rates) < len(group) else ""  # older rows lack it
+        return text + f" ({100 * np.mean(rates):.0f}%{some})"
 
     body = []
     for d, m, steps, n, v in keys:
         where = {"dataset": d, "steps": steps, "labels": n, "variant": v}
         group = select(runs, method=m, **where)
         use = [r["context_use"] for r in group if "context_use" in r]
-        errors = " / ".join(f"{np.mean(have):.3f}" if (have := [u[f] for u in use if f in u])
-                            else "-" for f in ("own", "episode", "shuffled", "deployed")) \
-            if use else "-"
+        errors = " / ".join(
+            f"{np.mean(have):.3f}" + (f" (n={len(have)})" if len(have) < len(group) else "")
+            if (have := [u[f] for u in use if f in u]) else "-"
+            for f in ("own", "episode", "shuffled", "deployed")) if use else "-"
         body.append([d, NAMES[m], str(steps), str(n), v or "-", str(len(group)),
                      *(outcome(group if not c else select(contexts, method=m + c, **where))
                        for c in MANIPULATION_CONTEXTS), errors])

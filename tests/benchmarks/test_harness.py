@@ -401,6 +401,22 @@ def test_manipulation_contexts_report_success_and_context_use(tmp_path):
     assert "| 16.4 | 0.100 / 0.280 / 0.300 / 0.250 |" in out.read_text()
 
 
+def test_manipulation_contexts_say_when_a_figure_covers_fewer_seeds(tmp_path):
+    """Rows from before a figure was recorded lack it: the mean of the rest says how many."""
+    lift = "oppo-sb/lift/mixed-v0"
+    old_use = {"own": 0.1, "shuffled": 0.3, "deployed": 0.2, "action_variance": 0.4}
+    rows = [{**_row("oppo", 0, None, dataset=lift), "success_rate": 0.0, "score": 1.0,
+             "returns": [1.0] * 50, "context_use": old_use},
+            {**_row("oppo", 1, None, dataset=lift), "success_rate": 0.1, "score": 3.0,
+             "returns": [3.0] * 50, "context_use": {**old_use, "episode": 0.25}},
+            {**_row("oppo@z_high", 0, None, dataset=lift), "score": 10.0},
+            {**_row("oppo@z_high", 1, None, dataset=lift), "score": 30.0, "success_rate": 0.4}]
+    out = tmp_path / "RESULTS.md"
+    tables.write_tables(rows, out)
+    assert "| 2 | 2.0 (5%) | 20.0 (40%, n=1) | - | - | - | - | - | " \
+        "0.100 / 0.250 (n=1) / 0.300 / 0.200 |" in out.read_text().split("## Manipulation")[1]
+
+
 def test_context_rows_carry_the_success_rate_of_envs_that_report_one(monkeypatch):
     import numpy as np
 
