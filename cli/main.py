@@ -843,8 +843,10 @@ def inspect_model(
     if plot is not None:
         check_output(plot, "--plot")
     model = OPPO.load(model_path, device="cpu")
-    table = Table("field", "value", title=f"{model_path} ({model.num_timesteps} steps, "
-                  f"dataset {model.dataset_id}, env {model.env_id})")
+    # Titles as plain lines: a table title wraps to the (narrow) table's width.
+    console.print(f"{model_path}: {model.num_timesteps} steps, dataset {model.dataset_id}, "
+                  f"env {model.env_id}")
+    table = Table("field", "value")
     for key, value in model.config.to_dict().items():
         table.add_row(key, str(value))
     console.print(table)
@@ -860,8 +862,8 @@ def inspect_model(
     data = _dataset(spec)
     space = z_space(model, data, segments, seed)
     q = np.quantile(space.distance, [0, 0.25, 0.5, 0.75, 1])
-    stats = Table("min", "25%", "median", "75%", "max", "z* percentile",
-                  title=f"distance from z* to {segments} dataset windows")
+    console.print(f"distance from z* to {segments} dataset windows:")
+    stats = Table("min", "25%", "median", "75%", "max", "z* percentile")
     stats.add_row(*(f"{v:.3f}" for v in q), f"{space.percentile:.0f}")
     console.print(stats)
     console.print("z* percentile: share of windows whose mean distance to the other windows "

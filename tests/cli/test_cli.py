@@ -81,6 +81,8 @@ def test_end_to_end_build_label_train_evaluate(store):
     assert "own z" in inspected.output and "deployed context" in inspected.output
     assert "same episode" in " ".join(inspected.output.split())  # rich wraps lines
     assert "observations: 2 numbers; actions: 2 numbers" in inspected.output
+    assert "m.zip: 20 steps, dataset oppo-sb/pointgoal/medium-v0, env oppo_sb/PointGoal-v0" \
+        in " ".join(inspected.output.split())
     ordered = invoke("inspect", store / "m.zip", "--segments", "50", "-p", store / "prefs")
     assert ordered.exit_code == 0, ordered.output
     assert re.search(r"Preferred segment nearer z\*: \d+\.\d% of the 50 pairs in ",
