@@ -353,14 +353,15 @@ def curve_halves(row: dict[str, Any]) -> str:
     return f"{sum(first) / len(first):.1f} / {sum(second) / len(second):.1f}"
 
 
-def context_mean(group: Sequence[dict[str, Any]], figure: str) -> str:
-    """A ``context_use`` figure's mean over the seeds of ``group`` (rows that carry
-    ``context_use``); over the seeds that measured it, counted, where only some did (rows made
-    before the figure existed lack it), and - where none did."""
-    have = [r["context_use"][figure] for r in group if figure in r["context_use"]]
+def context_mean(group: Sequence[dict[str, Any]], figure: str, digits: int = 4) -> str:
+    """A ``context_use`` figure's mean over the seeds of ``group``; over the seeds that
+    measured it, counted, where only some did (rows made before the figure, or before
+    ``context_use``, existed lack it), and - where none did."""
+    have = [r["context_use"][figure] for r in group if figure in r.get("context_use", {})]
     if not have:
         return "-"
-    return f"{np.mean(have):.4f}" + (f" (n={len(have)})" if len(have) < len(group) else "")
+    return f"{np.mean(have):.{digits}f}" + (f" (n={len(have)})" if len(have) < len(group)
+                                            else "")
 
 
 def context_drift(row: dict[str, Any]) -> str:
@@ -400,11 +401,9 @@ def context_table(runs: Sequence[dict[str, Any]], contexts: Sequence[dict[str, A
     for d, m, steps, n, v in keys:
         where = {"dataset": d, "steps": steps, "labels": n, "variant": v}
         group = select(runs, method=m, **where)
-        use = [r["context_use"] for r in group if "context_use" in r]
-        errors = " / ".join(
-            f"{np.mean(have):.3f}" + (f" (n={len(have)})" if len(have) < len(group) else "")
-            if (have := [u[f] for u in use if f in u]) else "-"
-            for f in ("own", "episode", "shuffled", "deployed")) if use else "-"
+        errors = " / ".join(context_mean(group, f, digits=3)
+                            for f in ("own", "episode", "shuffled", "deployed")) \
+            if any("context_use" in r for r in group) else "-"
         body.append([d, NAMES[m], str(steps), str(n), v or "-", str(len(group)),
                      *(outcome(group if not c else select(contexts, method=m + c, **where))
                        for c in MANIPULATION_CONTEXTS), errors])
